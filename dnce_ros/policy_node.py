@@ -1,0 +1,117 @@
+"""
+policy_node: answers every observation with the DNCE actor's action for the current goal.
+
+Subscribes ``goal`` (geometry_msgs/PoseStamped) and ``observation`` (sensor_msgs/JointState);
+publishes ``action`` (sensor_msgs/JointState) stamped with the answered observation's stamp.
+"""
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from dnce_ros import messages
+from dnce_ros.problem_log import ProblemLog
+from dnce_ros.policy import GoalReachingPolicy, default_checkpoint, load_actor
+from sim_bridge.tasks import get_spec
+from training.checkpoint import CheckpointError
+
+
+class StartupError(Exception):
+    """A configuration problem that must stop the node before it runs."""
+
+
+class PolicyNode(Node):
+    def __init__(self):
+        super().__init__('policy_node')
+        task = self.declare_parameter(
+            'task', 'fetch_reach',
+            ParameterDescriptor(description='Task name from sim_bridge.tasks.TASKS; fixes the '
+                                'observation layout and the goal space.', read_only=True)).value
+        path = self.declare_parameter(
+            'checkpoint', '',
+            ParameterDescriptor(description='Path to a safetensors checkpoint written by '
+                                '`dnce train`; empty = the checkpoint shipped for the task.',
+                                read_only=True)).value
+        device = self.declare_parameter(
+            'device', 'cpu',
+            ParameterDescriptor(description="Inference device: 'cpu' (numpy, lowest latency), "
+                                "'cuda' or 'auto'.", read_only=True)).value
+        deterministic = self.declare_parameter(
+            'deterministic', True,
+            ParameterDescriptor(description='Act with the policy mode (true) or sample from '
+                                'the stochastic actor (false, for exploration).')).value
+        try:
+            spec = get_spec(task)
+        except KeyError as exc:
+            raise StartupError(exc.args[0]) from None
+        path = path or str(default_checkpoint(task))
+        try:
+            actor = load_actor(path, spec, device)
+        except CheckpointError as exc:
+            raise StartupError(str(exc)) from None
+        self.spec = spec
+        self.policy = GoalReachingPolicy(spec, actor, deterministic)
+        self.action_pub = self.create_publisher(JointState, 'action', messages.CONTROL_QOS)
+        self.create_subscription(PoseStamped, 'goal', self.on_goal, messages.GOAL_QOS)
+        self.create_subscription(JointState, 'observation', self.on_observation,
+                                 messages.CONTROL_QOS)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.report_bad_observation = ProblemLog(self.get_logger().error)
+        self.get_logger().info(f'task {task}, checkpoint {path}, device {device}; waiting for '
+                               f'a goal on {self.resolve_topic_name("goal")}')
+
+    def _on_set_parameters(self, params):
+        for p in params:
+            if p.name == 'deterministic':
+                self.policy.deterministic = bool(p.value)
+        return SetParametersResult(successful=True)
+
+    def on_goal(self, msg: PoseStamped) -> None:
+        try:
+            position = messages.goal_position_from_pose(msg)
+            self.policy.set_goal_position(position)
+        except ValueError as exc:
+            self.get_logger().warning(f'goal rejected, keeping the previous one: {exc}')
+            return
+        self.get_logger().info(f'new goal {position.round(3).tolist()}')
+
+    def on_observation(self, msg: JointState) -> None:
+        try:
+            state = messages.vector_from_message(msg, self.spec.state_dim, 'observation')
+        except ValueError as exc:
+            self.report_bad_observation(f'observation rejected: {exc}')
+            return
+        if self.policy.goal is None:
+            self.get_logger().info('observation received but no goal yet',
+                                   throttle_duration_sec=5.0)
+            return
+        action = self.policy.act(state)
+        self.action_pub.publish(
+            messages.vector_message(action, self.spec.action_labels, msg.header.stamp))
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    try:
+        node = PolicyNode()
+    except StartupError as exc:
+        print(f'policy_node: {exc}', file=sys.stderr)
+        rclpy.try_shutdown()
+        sys.exit(2)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,121 @@
+"""Launch-free orchestration: nodes as child processes, watched and stopped cleanly."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+# Executable name -> module, so children run with this interpreter whether or not the
+# console scripts are on PATH.
+MODULES = {'sim_bridge': 'sim_bridge.node', 'policy_node': 'dnce_ros.policy_node',
+           'learner_node': 'dnce_ros.learner_node', 'echo_node': 'dnce_ros.echo_node'}
+
+
+def ros_environment(domain_id: int | None = None) -> dict[str, str]:
+    """Return this environment with DDS kept on loopback and a domain id of its own."""
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    if domain_id is not None:
+        env['ROS_DOMAIN_ID'] = str(domain_id)
+    env.setdefault('ROS_DOMAIN_ID', str(domain_id_for(os.getpid())))
+    env.setdefault('MUJOCO_GL', 'egl')
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def domain_id_for(seed: int) -> int:
+    # 1..101 are valid for Fast DDS on every platform; avoid 0, the default others use.
+    return 1 + seed % 101
+
+
+class NodeProcess:
+    def __init__(self, executable: str, params: dict | None = None, namespace: str = '',
+                 env: dict | None = None, log_dir: Path | None = None,
+                 extra_args: list[str] | None = None):
+        self.name = executable + (namespace.replace('/', '_') if namespace else '')
+        cmd = [sys.executable, '-m', MODULES[executable], '--ros-args']
+        for key, value in (params or {}).items():
+            if isinstance(value, bool):
+                value = str(value).lower()
+            cmd += ['-p', f'{key}:={value}']
+        if namespace:
+            cmd += ['-r', f'__ns:={namespace}']
+        cmd += extra_args or []
+        self.log_path = None
+        out = subprocess.DEVNULL
+        if log_dir is not None:
+            log_dir.mkdir(parents=True, exist_ok=True)
+            self.log_path = log_dir / f'{self.name}.log'
+            out = open(self.log_path, 'w')
+        self.proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def log_tail(self, lines: int = 15) -> str:
+        if self.log_path is None or not self.log_path.exists():
+            return ''
+        return '\n'.join(self.log_path.read_text(errors='replace').splitlines()[-lines:])
+
+    def stop(self, timeout: float = 5.0) -> int:
+        """SIGINT (a clean rclpy shutdown), then SIGTERM, then SIGKILL."""
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 2.0),
+                          (signal.SIGKILL, 2.0)):
+            if self.proc.poll() is not None:
+                break
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(wait)
+            except subprocess.TimeoutExpired:
+                continue
+        return self.proc.returncode
+
+
+class ChildDied(RuntimeError):
+    pass
+
+
+class ProcessGroup:
+    """Children that must all stay alive; ``check`` raises ChildDied naming the one that died."""
+
+    def __init__(self):
+        self.children: list[NodeProcess] = []
+
+    def start(self, *args, **kwargs) -> NodeProcess:
+        child = NodeProcess(*args, **kwargs)
+        self.children.append(child)
+        return child
+
+    def check(self) -> None:
+        for child in self.children:
+            if not child.alive():
+                tail = child.log_tail()
+                raise ChildDied(f'{child.name} exited with code {child.proc.returncode}'
+                                + (f'; last output:\n{tail}' if tail else ''))
+
+    def stop(self) -> dict[str, int]:
+        return {child.name: child.stop() for child in reversed(self.children)}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+def wait_until(predicate, timeout: float, spin=None, group: ProcessGroup | None = None,
+               what: str = 'condition') -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if group is not None:
+            group.check()
+        if time.monotonic() > deadline:
+            raise TimeoutError(f'timed out after {timeout:.0f} s waiting for {what}')
+        if spin is not None:
+            spin(0.01)
+        else:
+            time.sleep(0.01)

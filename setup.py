@@ -1,0 +1,32 @@
+from glob import glob
+
+from setuptools import setup
+
+package_name = 'dnce_ros'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=['dnce_ros', 'sim_bridge', 'training'],
+    package_data={'dnce_ros': ['checkpoints/*.safetensors']},
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+    ],
+    # Python dependencies are pinned in requirements.txt (most have no rosdep key).
+    install_requires=['setuptools'],
+    zip_safe=False,
+    maintainer='dnce_ros developers',
+    maintainer_email='dnce_ros@example.com',
+    description='Goal-reaching policies trained by Distributional NCE, over ROS 2.',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'sim_bridge = sim_bridge.node:main',
+            'policy_node = dnce_ros.policy_node:main',
+            'dnce = dnce_ros.cli:main',
+        ],
+    },
+)

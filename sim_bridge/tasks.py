@@ -1,0 +1,498 @@
+"""The task registry: every fact about a task lives here, and nowhere else.
+
+A task is a gymnasium env whose observation is ``[state, goal]``; the goal half has the state's
+shape, as in the official contrastive RL code, so a future state relabelled into a goal (the
+``relabel_indices`` of the state copied into ``goal_template``) looks exactly like a commanded
+goal. ``TaskSpec`` is importable without MuJoCo, so ROS nodes can validate messages without
+building a simulator: the simulators live in one module per family (``fetch``, ``sawyer``,
+``images``, ``maze``, ``toy``) and are imported only when ``make`` builds one.
+"""
+from __future__ import annotations
+
+import abc
+import dataclasses
+import importlib
+import math
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """Everything a node, trainer or test needs to know about a task without building it."""
+
+    name: str
+    # Labels of the state vector (``env.state_vector()``). For image tasks the state half of
+    # the observation is an image and these label the simulator state behind it.
+    state_labels: tuple[str, ...]
+    # Continuous: one label per action dimension. Discrete: one label per action.
+    action_labels: tuple[str, ...]
+    # Goal half of the observation before a position is written into it.
+    goal_template: tuple[float, ...]
+    # Start indices in the goal half where a commanded xyz position is written.
+    goal_position_slots: tuple[int, ...]
+    # Goal components a relabelled (future-state) goal takes from the state; the rest come
+    # from the template.
+    relabel_indices: tuple[int, ...]
+    # Box of commandable goal positions (world frame, metres).
+    goal_low: tuple[float, float, float]
+    goal_high: tuple[float, float, float]
+    # The body or site that a PoseStamped goal positions.
+    goal_point: str
+    success_threshold: float
+    episode_steps: int
+    control_dt: float
+    paper_figure: str = ''
+    # State component that fills each relabel index (default: the same index). Lets a goal
+    # slot hold the object's position although the state has the gripper there.
+    relabel_sources: tuple[int, ...] = ()
+    # Added to the goal half wherever a position is written or relabelled (sawyer_bin
+    # commands the hand 3 cm above the block); zero elsewhere. Empty means no offset.
+    goal_offset: tuple[float, ...] = ()
+    # How many coordinates of a commanded position the task uses (2 for planar tasks).
+    position_dims: int = 3
+    # Discrete-state tasks: world position of each state; the goal half is a one-hot of the
+    # state nearest the commanded position.
+    goal_nodes: tuple[tuple[float, float, float], ...] = ()
+    discrete_actions: bool = False
+    # Transitions are random given (state, action): noise in the maze, chance in the toys.
+    stochastic: bool = False
+    # Image tasks: (H, W, C) of the state render; observation is (H, W, 2C) uint8.
+    image_shape: tuple[int, int, int] | None = None
+    # Image tasks: the state task whose vector, goals and success rule they share.
+    vector_task: str = ''
+
+    def __post_init__(self):
+        if self.image_shape is not None:
+            return
+        n = len(self.state_labels)
+        if len(self.goal_template) != n:
+            raise ValueError(f'{self.name}: goal_template has {len(self.goal_template)} '
+                             f'entries for a {n}-d state')
+        if self.relabel_sources and len(self.relabel_sources) != len(self.relabel_indices):
+            raise ValueError(f'{self.name}: relabel_sources and relabel_indices differ in length')
+        if self.goal_offset and len(self.goal_offset) != n:
+            raise ValueError(f'{self.name}: goal_offset must have one entry per state component')
+        if self.goal_nodes and len(self.goal_nodes) != n:
+            raise ValueError(f'{self.name}: one goal node per (one-hot) state component')
+
+    @property
+    def is_image(self) -> bool:
+        return self.image_shape is not None
+
+    @property
+    def state_shape(self) -> tuple[int, ...]:
+        return tuple(self.image_shape) if self.is_image else (len(self.state_labels),)
+
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        if self.is_image:
+            h, w, c = self.image_shape
+            return (h, w, 2 * c)
+        return (2 * len(self.state_labels),)
+
+    @property
+    def state_dim(self) -> int:
+        """Size of the state half of the observation (pixels x channels for image tasks)."""
+        return math.prod(self.state_shape)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_labels)
+
+    @property
+    def obs_dim(self) -> int:
+        return 2 * self.state_dim
+
+    def _offset(self, dtype) -> np.ndarray | None:
+        return np.asarray(self.goal_offset, dtype=dtype) if self.goal_offset else None
+
+    def goal_from_position(self, position) -> np.ndarray:
+        """Goal half of the observation for a commanded position."""
+        if self.is_image:
+            raise ValueError(f'{self.name}: an image goal is a render of the scene; command it '
+                             f'with env.set_goal_position(position)')
+        xyz = np.asarray(position, dtype=np.float64).reshape(3)
+        if self.goal_nodes:
+            goal = np.zeros(len(self.goal_nodes))
+            goal[self.nearest_node(xyz)] = 1.0
+            return goal
+        goal = np.array(self.goal_template, dtype=np.float64)
+        n = self.position_dims
+        for start in self.goal_position_slots:
+            goal[start:start + n] = xyz[:n]
+            if self.goal_offset:
+                goal[start:start + n] += self._offset(np.float64)[start:start + n]
+        return goal
+
+    def goal_from_state(self, state: np.ndarray) -> np.ndarray:
+        """Relabel future states (..., state_dim) into goals of the same shape."""
+        state = np.asarray(state)
+        if self.is_image:
+            return state.copy()
+        goal = np.broadcast_to(np.asarray(self.goal_template, dtype=state.dtype),
+                               state.shape).copy()
+        idx = list(self.relabel_indices)
+        goal[..., idx] = state[..., list(self.relabel_sources or self.relabel_indices)]
+        if self.goal_offset:
+            goal[..., idx] += self._offset(state.dtype)[idx]
+        return goal
+
+    def nearest_node(self, position) -> int:
+        """Index of the discrete state whose node is nearest to a position."""
+        n = self.position_dims
+        nodes = np.asarray(self.goal_nodes)[:, :n]
+        xyz = np.asarray(position, dtype=np.float64).reshape(3)[:n]
+        return int(np.argmin(np.linalg.norm(nodes - xyz, axis=1)))
+
+    def goal_position_problem(self, position) -> str | None:
+        """Say why a commanded position is unusable, or None when it is fine."""
+        xyz = [float(v) for v in position]
+        if not all(math.isfinite(v) for v in xyz):
+            return f'goal position {xyz} is not finite'
+        # Planar tasks ignore the coordinates they do not use (z for the maze).
+        outside = [f'{axis}={v:.3f} not in [{lo:.3f}, {hi:.3f}]'
+                   for axis, v, lo, hi in list(zip('xyz', xyz, self.goal_low,
+                                                   self.goal_high))[:self.position_dims]
+                   if not lo <= v <= hi]
+        if outside:
+            return 'goal outside the goal space: ' + ', '.join(outside)
+        if self.goal_nodes:
+            node = np.asarray(self.goal_nodes[self.nearest_node(xyz)])[:self.position_dims]
+            if np.linalg.norm(node - xyz[:self.position_dims]) >= self.success_threshold:
+                return f'goal {xyz} is not at a state of the MDP; states: {self.goal_nodes}'
+        return None
+
+
+class GoalTask(gym.Env, abc.ABC):
+    """A goal-reaching task with the hooks the sim_bridge node needs.
+
+    Subclasses build the simulator and implement the ``_``-methods; the observation layout,
+    goal handling and success rule are shared so that every task behaves the same way.
+    """
+
+    metadata = {'render_modes': []}
+    spec_: TaskSpec
+
+    def __init__(self, spec: TaskSpec):
+        self.spec_ = spec
+        high = np.full(spec.obs_dim, np.inf, dtype=np.float64)
+        self.observation_space = gym.spaces.Box(-high, high, dtype=np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (spec.action_dim,), dtype=np.float32)
+        self._goal_position = np.zeros(3)
+        self._goal_half = None
+        self._steps = 0
+
+    # -- subclass hooks -------------------------------------------------------------------
+    @abc.abstractmethod
+    def _reset_sim(self, seed: int | None) -> None:
+        ...
+
+    @abc.abstractmethod
+    def _step_sim(self, action: np.ndarray) -> None:
+        ...
+
+    @abc.abstractmethod
+    def _state(self) -> np.ndarray:
+        ...
+
+    @abc.abstractmethod
+    def _sample_goal_position(self) -> np.ndarray:
+        ...
+
+    @abc.abstractmethod
+    def goal_point_position(self) -> np.ndarray:
+        """World position of the body that the goal positions (gripper or object)."""
+        ...
+
+    @abc.abstractmethod
+    def ee_position(self) -> np.ndarray:
+        ...
+
+    @abc.abstractmethod
+    def joint_states(self) -> tuple[list[str], np.ndarray, np.ndarray]:
+        """(names, positions, velocities) of the robot's joints."""
+        ...
+
+    def place_goal_point(self, position) -> None:
+        """Teleport the goal point (and the robot beside it) to a position; for goal renders."""
+        raise NotImplementedError(f'{self.spec_.name} cannot place its goal point')
+
+    def _coerce_action(self, action) -> np.ndarray:
+        return np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+
+    # -- shared behaviour -----------------------------------------------------------------
+    @property
+    def goal_position(self) -> np.ndarray:
+        return self._goal_position.copy()
+
+    def set_goal_position(self, position) -> None:
+        self._goal_position = np.asarray(position, dtype=np.float64).reshape(3).copy()
+        # The goal half changes only here, so it is built once per goal, not once per step.
+        self._goal_half = None if self.spec_.is_image else \
+            self.spec_.goal_from_position(self._goal_position)
+
+    def goal_distance(self) -> float:
+        return float(np.linalg.norm(self.goal_point_position() - self._goal_position))
+
+    def is_success(self) -> bool:
+        return self.goal_distance() < self.spec_.success_threshold
+
+    def state_vector(self) -> np.ndarray:
+        """The task's state vector, labelled by ``spec.state_labels`` (also for image tasks)."""
+        return self._state()
+
+    def observation(self) -> np.ndarray:
+        return np.concatenate([self._state(), self._goal_half])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._reset_sim(seed)
+        self._steps = 0
+        if options and options.get('goal_position') is not None:
+            self.set_goal_position(options['goal_position'])
+        else:
+            self.set_goal_position(self._sample_goal_position())
+        return self.observation(), {'is_success': self.is_success()}
+
+    def step(self, action):
+        self._step_sim(self._coerce_action(action))
+        self._steps += 1
+        success = self.is_success()
+        truncated = self._steps >= self.spec_.episode_steps
+        # Reward-free method: the reward is only the success indicator, for logging.
+        return self.observation(), float(success), False, truncated, {'is_success': success}
+
+
+# -- specs ----------------------------------------------------------------------------------
+def _box_around(centre, half_width) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    low = tuple(float(c - h) for c, h in zip(centre, half_width))
+    high = tuple(float(c + h) for c, h in zip(centre, half_width))
+    return low, high
+
+
+def _fetch_reach_spec() -> TaskSpec:
+    # Initial gripper position of FetchReach-v4 (deterministic); the env samples targets
+    # uniformly within +-0.15 m of it (gymnasium-robotics MujocoFetchEnv._sample_goal).
+    home = (1.34183525, 0.74910104, 0.53472381)
+    reach = 0.15
+    return TaskSpec(
+        name='fetch_reach',
+        state_labels=('grip_x', 'grip_y', 'grip_z', 'finger_r', 'finger_l',
+                      'grip_vx', 'grip_vy', 'grip_vz', 'finger_vr', 'finger_vl'),
+        action_labels=('dx', 'dy', 'dz', 'gripper'),
+        goal_template=(0.0,) * 10,
+        goal_position_slots=(0,),
+        relabel_indices=(0, 1, 2),
+        goal_low=tuple(h - reach for h in home),
+        goal_high=tuple(h + reach for h in home),
+        goal_point='robot0:grip',
+        success_threshold=0.05,
+        episode_steps=50,
+        control_dt=0.04,
+        paper_figure='Table 2, App. E.2',
+    )
+
+
+def _fetch_push_spec() -> TaskSpec:
+    # FetchPush-v4: targets are the initial gripper xy +-0.15 m, on the table (z = the
+    # block's resting height). z gets +-2 cm so a commanded goal need not match to the micron.
+    home_xy, table_z = (1.3455406992, 0.7490243332), 0.4246997490299934
+    low, high = _box_around(home_xy + (table_z,), (0.15, 0.15, 0.02))
+    return TaskSpec(
+        name='fetch_push',
+        state_labels=('grip_x', 'grip_y', 'grip_z', 'block_x', 'block_y', 'block_z',
+                      'block_rel_x', 'block_rel_y', 'block_rel_z', 'finger_r', 'finger_l',
+                      'block_rot_x', 'block_rot_y', 'block_rot_z',
+                      'block_rel_vx', 'block_rel_vy', 'block_rel_vz',
+                      'block_wx', 'block_wy', 'block_wz',
+                      'grip_vx', 'grip_vy', 'grip_vz', 'finger_vr', 'finger_vl'),
+        # The gripper action is accepted but ignored: FetchPush blocks the fingers.
+        action_labels=('dx', 'dy', 'dz', 'gripper'),
+        goal_template=(0.0,) * 25,
+        # Official contrastive RL layout: the target in both the gripper and block slots, so a
+        # relabelled goal takes the future block position for both.
+        goal_position_slots=(0, 3),
+        relabel_indices=(0, 1, 2, 3, 4, 5),
+        relabel_sources=(3, 4, 5, 3, 4, 5),
+        goal_low=low,
+        goal_high=high,
+        goal_point='object0',
+        success_threshold=0.05,
+        episode_steps=50,
+        control_dt=0.04,
+        paper_figure='Table 2, App. E.2',
+    )
+
+
+def _sawyer_push_spec() -> TaskSpec:
+    # Goal box of the official SawyerPush (x in [-0.1, 0.1], y in [0.5, 0.9]); push-v3 puts
+    # the target at the puck's resting height, 0.0194 m, given +-2 cm here.
+    return TaskSpec(
+        name='sawyer_push',
+        state_labels=('tcp_x', 'tcp_y', 'tcp_z', 'obj_x', 'obj_y', 'obj_z', 'gripper_open'),
+        action_labels=('dx', 'dy', 'dz', 'gripper'),
+        goal_template=(0.0,) * 6 + (0.5,),
+        goal_position_slots=(0, 3),
+        relabel_indices=(0, 1, 2, 3, 4, 5),
+        relabel_sources=(3, 4, 5, 3, 4, 5),
+        goal_low=(-0.1, 0.5, 0.0),
+        goal_high=(0.1, 0.9, 0.04),
+        goal_point='obj',
+        success_threshold=0.05,
+        episode_steps=150,
+        control_dt=0.0125,
+        paper_figure='Table 2, App. E.2',
+    )
+
+
+def _sawyer_bin_spec() -> TaskSpec:
+    # Goals t*(bin_goal + U(-.05,.05)^3) + (1-t)*obj_init with z ~ U(0.03, 0.12) (official
+    # SawyerBin.reset); bin_goal = (0.12, 0.7, 0), obj_init in [-0.21,-0.03]x[0.65,0.75]
+    # (bin-picking-v3), so the box is the hull of both.
+    return TaskSpec(
+        name='sawyer_bin',
+        state_labels=('hand_x', 'hand_y', 'hand_z', 'gripper_open', 'obj_x', 'obj_y', 'obj_z'),
+        action_labels=('dx', 'dy', 'dz', 'gripper'),
+        goal_template=(0.0, 0.0, 0.0, 0.4, 0.0, 0.0, 0.0),
+        goal_position_slots=(0, 4),
+        relabel_indices=(0, 1, 2, 4, 5, 6),
+        relabel_sources=(4, 5, 6, 4, 5, 6),
+        goal_offset=(0.0, 0.0, 0.03, 0.0, 0.0, 0.0, 0.0),
+        goal_low=(-0.21, 0.65, 0.03),
+        goal_high=(0.17, 0.75, 0.12),
+        goal_point='obj',
+        success_threshold=0.05,
+        episode_steps=150,
+        control_dt=0.0125,
+        paper_figure='Table 2, App. E.2',
+    )
+
+
+def _image_spec(vector: TaskSpec) -> TaskSpec:
+    # Same robot, goals and success rule; the observation halves are 64x64 RGB renders, and a
+    # relabelled goal is the whole future image.
+    return dataclasses.replace(
+        vector, name=vector.name + '_image', image_shape=(64, 64, 3), vector_task=vector.name,
+        goal_template=(), goal_position_slots=(), relabel_indices=(), relabel_sources=(),
+        goal_offset=())
+
+
+def _maze_spec() -> TaskSpec:
+    # The 11x11 four-rooms layout of sim_bridge.maze; x is the column, y the row, cells 1x1.
+    return TaskSpec(
+        name='maze2d_stochastic',
+        state_labels=('x', 'y'),
+        action_labels=('dx', 'dy'),
+        goal_template=(0.0, 0.0),
+        goal_position_slots=(0,),
+        relabel_indices=(0, 1),
+        position_dims=2,
+        goal_low=(0.0, 0.0, 0.0),
+        goal_high=(11.0, 11.0, 0.0),
+        goal_point='agent',
+        success_threshold=1.0,
+        episode_steps=50,
+        control_dt=1.0,
+        stochastic=True,
+        paper_figure='Fig. 10',
+    )
+
+
+def _toy_spec(name: str, nodes, actions: tuple[str, ...], figure: str) -> TaskSpec:
+    # One-hot states; a node per state places it in the world so that a PoseStamped goal
+    # (snapped to the nearest node) and the ee_pose topic mean something.
+    n = len(nodes)
+    xs, ys = [p[0] for p in nodes], [p[1] for p in nodes]
+    return TaskSpec(
+        name=name,
+        state_labels=tuple(f's{i + 1}' for i in range(n)),
+        action_labels=actions,
+        goal_template=(0.0,) * n,
+        goal_position_slots=(),
+        relabel_indices=tuple(range(n)),
+        goal_nodes=tuple(nodes),
+        position_dims=2,
+        goal_low=(min(xs), min(ys), 0.0),
+        goal_high=(max(xs), max(ys), 0.0),
+        goal_point='agent',
+        success_threshold=0.5,
+        episode_steps=20,
+        control_dt=1.0,
+        discrete_actions=True,
+        stochastic=True,
+        paper_figure=figure,
+    )
+
+
+# Node positions follow the figure's drawing: 1 on the left, the goal on the right, the
+# deterministic detour above, the trap below.
+TOY_TRAP_NODES = ((0.0, 0.0, 0.0), (1.0, 1.0, 0.0), (1.0, -1.0, 0.0), (2.0, 0.0, 0.0))
+TOY_CHAIN_NODES = ((0.0, 0.0, 0.0), (1.0, 1.0, 0.0), (1.0, -1.0, 0.0), (2.0, -1.0, 0.0),
+                   (2.0, 1.0, 0.0), (3.0, 0.0, 0.0))
+
+
+# -- registry -------------------------------------------------------------------------------
+SPECS: dict[str, TaskSpec] = {'fetch_reach': _fetch_reach_spec()}
+_FACTORIES: dict[str, Callable[..., gym.Env]] = {}
+
+
+def register(spec: TaskSpec, factory: Callable[..., gym.Env]) -> None:
+    SPECS[spec.name] = spec
+    _FACTORIES[spec.name] = factory
+
+
+def unknown_task_message(name: str) -> str:
+    return f'unknown task {name!r}; valid tasks: {", ".join(TASKS)}'
+
+
+def get_spec(name: str) -> TaskSpec:
+    if name not in SPECS:
+        raise KeyError(unknown_task_message(name))
+    return SPECS[name]
+
+
+def make(name: str, **kwargs) -> gym.Env:
+    """Build a task env by name; ``info['is_success']`` is reported on every step."""
+    if name not in _FACTORIES:
+        raise KeyError(unknown_task_message(name))
+    return _FACTORIES[name](**kwargs)
+
+
+def _make_fetch_reach(**kwargs):
+    from sim_bridge.fetch import FetchReachTask
+    return FetchReachTask(SPECS['fetch_reach'], **kwargs)
+
+
+def _lazy(name: str, module: str, cls: str) -> Callable[..., gym.Env]:
+    # The simulator module is imported on first use, keeping this module MuJoCo-free.
+    def factory(**kwargs):
+        return getattr(importlib.import_module(module), cls)(SPECS[name], **kwargs)
+    factory.__name__ = f'make_{name}'
+    return factory
+
+
+def _register_all() -> None:
+    fetch_push, sawyer_push = _fetch_push_spec(), _sawyer_push_spec()
+    for spec, module, cls in (
+            (fetch_push, 'sim_bridge.fetch', 'FetchPushTask'),
+            (sawyer_push, 'sim_bridge.sawyer', 'SawyerPushTask'),
+            (_sawyer_bin_spec(), 'sim_bridge.sawyer', 'SawyerBinTask'),
+            (_image_spec(SPECS['fetch_reach']), 'sim_bridge.images', 'FetchReachImageTask'),
+            (_image_spec(fetch_push), 'sim_bridge.images', 'FetchPushImageTask'),
+            (_image_spec(sawyer_push), 'sim_bridge.images', 'SawyerPushImageTask'),
+            (_maze_spec(), 'sim_bridge.maze', 'MazeTask'),
+            (_toy_spec('toy_trap', TOY_TRAP_NODES, ('a1', 'a2'), 'Fig. 1a'),
+             'sim_bridge.toy', 'TrapTask'),
+            (_toy_spec('toy_chain', TOY_CHAIN_NODES, ('none',), 'Fig. 1b'),
+             'sim_bridge.toy', 'ChainTask')):
+        register(spec, _lazy(spec.name, module, cls))
+
+
+_FACTORIES['fetch_reach'] = _make_fetch_reach
+_register_all()
+
+# Computed after every registration so it lists all tasks, in registration (DESIGN) order.
+TASKS: tuple[str, ...] = tuple(SPECS)

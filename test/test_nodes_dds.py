@@ -1,0 +1,204 @@
+"""sim_bridge and policy_node as separate processes over real DDS (loopback only).
+
+The test process is itself a separate ROS participant: it sends goals, observations and bad
+messages, and reads the nodes' output.
+"""
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from dnce_ros import messages
+from dnce_ros.demo import DemoClient, run_goals, sample_goals, wait_for_graph
+from dnce_ros.processes import ProcessGroup, ros_environment, wait_until
+from sim_bridge.tasks import get_spec
+
+pytestmark = pytest.mark.dds
+SPEC = get_spec('fetch_reach')
+
+
+@pytest.fixture
+def ros_context():
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.try_shutdown(context=context)
+
+
+def test_arm_reaches_goals_sent_from_another_process(tmp_path, ros_context):
+    env = ros_environment()
+    with ProcessGroup() as group:
+        group.start('sim_bridge', {'task': 'fetch_reach', 'seed': 5}, env=env, log_dir=tmp_path)
+        group.start('policy_node', {'task': 'fetch_reach'}, env=env, log_dir=tmp_path)
+        client = DemoClient()  # uses the default context, initialised below
+        try:
+            wait_for_graph(client, group)
+            results = run_goals(client, group, sample_goals('fetch_reach', 10, seed=99))
+        finally:
+            client.destroy_node()
+        group.check()
+    reached = [r['final_distance'] < 0.05 for r in results]
+    assert sum(reached) >= 8, results
+    # Every action answered an observation of the sim with the same stamp.
+    assert client.latencies_ns, 'no action was paired with an observation by stamp'
+
+
+@pytest.fixture(autouse=True)
+def default_context():
+    rclpy.init()
+    yield
+    rclpy.try_shutdown()
+
+
+class Probe(Node):
+    def __init__(self):
+        super().__init__('probe')
+        self.goal_pub = self.create_publisher(PoseStamped, 'goal', messages.GOAL_QOS)
+        self.obs_pub = self.create_publisher(JointState, 'observation', messages.CONTROL_QOS)
+        self.act_pub = self.create_publisher(JointState, 'action', messages.CONTROL_QOS)
+        self.actions = {}
+        self.observations = []
+        self.create_subscription(JointState, 'action', self._on_action, messages.CONTROL_QOS)
+        self.create_subscription(JointState, 'observation', self.observations.append,
+                                 messages.CONTROL_QOS)
+
+    def _on_action(self, msg):
+        self.actions[messages.stamp_key(msg.header.stamp)] = np.array(msg.position)
+
+    def spin(self, seconds):
+        rclpy.spin_once(self, timeout_sec=seconds)
+
+    def ask(self, state, seconds, group):
+        stamp = messages.time_from_seconds(seconds)
+        self.obs_pub.publish(messages.vector_message(state, SPEC.state_labels, stamp))
+        key = messages.stamp_key(stamp)
+        wait_until(lambda: key in self.actions, 10.0, self.spin, group, 'an action')
+        return self.actions[key]
+
+
+def _settle(probe, seconds=1.0):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        probe.spin(0.02)
+
+
+def test_policy_node_survives_bad_goals_and_observations(tmp_path):
+    env = ros_environment()
+    with ProcessGroup() as group:
+        policy = group.start('policy_node', {'task': 'fetch_reach'}, env=env, log_dir=tmp_path)
+        probe = Probe()
+        wait_until(lambda: probe.count_subscribers('observation') >= 1
+                   and probe.count_subscribers('goal') >= 1, 30.0, probe.spin, group,
+                   'policy_node')
+        good = np.add(SPEC.goal_low, SPEC.goal_high) / 2
+        probe.goal_pub.publish(messages.pose_message(good, messages.time_from_seconds(0)))
+        state = np.linspace(-0.1, 0.1, SPEC.state_dim) + np.r_[good, np.zeros(7)]
+        first = probe.ask(state, 1.0, group)
+
+        nan_goal = messages.pose_message(good, messages.time_from_seconds(0))
+        nan_goal.pose.position.y = float('nan')
+        probe.goal_pub.publish(nan_goal)
+        _settle(probe, 0.5)
+        probe.goal_pub.publish(messages.pose_message(good + 0.05, messages.time_from_seconds(0),
+                                                     frame='map'))
+        _settle(probe, 0.5)
+        probe.goal_pub.publish(messages.pose_message((9.0, 9.0, 9.0),
+                                                     messages.time_from_seconds(0)))
+        _settle(probe, 0.5)
+        probe.obs_pub.publish(messages.vector_message(np.zeros(7), ['x'] * 7,
+                                                      messages.time_from_seconds(2.0)))
+        _settle(probe, 0.5)
+        again = probe.ask(state, 3.0, group)
+        assert policy.alive()
+        np.testing.assert_array_equal(again, first)  # the previous goal stayed
+        assert messages.stamp_key(messages.time_from_seconds(2.0)) not in probe.actions
+        probe.destroy_node()
+    log = policy.log_tail(200)
+    warnings = [line for line in log.splitlines() if 'goal rejected' in line]
+    assert len(warnings) == 3, log
+    assert 'is not finite' in warnings[0]
+    assert "goal frame is 'map', expected 'world'" in warnings[1]
+    assert 'goal outside the goal space' in warnings[2] and 'not in [' in warnings[2]
+    assert 'observation has 7 values, expected 10' in log
+
+
+def test_sim_bridge_pairs_actions_by_stamp_and_survives_bad_actions(tmp_path):
+    env = ros_environment()
+    with ProcessGroup() as group:
+        sim = group.start('sim_bridge', {'task': 'fetch_reach', 'resend_period': 0.1},
+                          env=env, log_dir=tmp_path)
+        probe = Probe()
+        wait_until(lambda: probe.count_subscribers('goal') >= 1
+                   and probe.count_publishers('observation') >= 1, 30.0, probe.spin, group,
+                   'sim_bridge')
+        goal = np.array(SPEC.goal_high) - 0.02
+        probe.goal_pub.publish(messages.pose_message(goal, messages.time_from_seconds(0)))
+        wait_until(lambda: probe.observations, 10.0, probe.spin, group, 'an observation')
+        first = probe.observations[-1]
+        stamp = first.header.stamp
+        # Wrong length, NaN, and a stale stamp: none may step the sim.
+        probe.act_pub.publish(messages.vector_message(np.zeros(3), 'abc', stamp))
+        probe.act_pub.publish(messages.vector_message([np.nan, 0, 0, 0], 'abcd', stamp))
+        probe.act_pub.publish(messages.vector_message(np.ones(4), 'abcd',
+                                                      messages.time_from_seconds(99.0)))
+        _settle(probe, 0.5)
+        stamps = {messages.stamp_key(o.header.stamp) for o in probe.observations}
+        assert stamps == {messages.stamp_key(stamp)}  # only re-sends of the first observation
+        probe.act_pub.publish(messages.vector_message(np.ones(4), 'abcd', stamp))
+        wait_until(lambda: messages.stamp_key(probe.observations[-1].header.stamp)
+                   != messages.stamp_key(stamp), 10.0, probe.spin, group, 'the next step')
+        step = probe.observations[-1]
+        assert messages.stamp_key(step.header.stamp) == round(SPEC.control_dt * 1e9)
+        assert np.linalg.norm(np.subtract(step.position[:3], first.position[:3])) > 1e-3
+        assert sim.alive()
+        probe.destroy_node()
+    log = sim.log_tail(200)
+    assert 'action has 3 values, expected 4' in log
+    assert 'non-finite' in log
+
+
+@pytest.mark.parametrize('checkpoint, reason', [('/nonexistent/ckpt.safetensors',
+                                                 'does not exist'),
+                                                ('BAD', 'not a readable safetensors file')])
+def test_policy_node_stops_at_start_on_a_bad_checkpoint(tmp_path, checkpoint, reason):
+    if checkpoint == 'BAD':
+        checkpoint = str(tmp_path / 'bad.safetensors')
+        (tmp_path / 'bad.safetensors').write_text('garbage')
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.policy_node', '--ros-args', '-p',
+                           f'checkpoint:={checkpoint}'], env=ros_environment(),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and reason in lines[0], proc.stderr
+
+
+def test_unknown_task_stops_sim_bridge_with_the_valid_names():
+    proc = subprocess.run([sys.executable, '-m', 'sim_bridge.node', '--ros-args', '-p',
+                           'task:=fetch_teleport'], env=ros_environment(),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "unknown task 'fetch_teleport'; valid tasks: fetch_reach" in proc.stderr
+
+
+def test_demo_exits_non_zero_when_a_node_dies(tmp_path):
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli', 'demo', '--goals', '2',
+                           '--checkpoint', str(tmp_path / 'missing.safetensors')],
+                          env=ros_environment(), capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 1
+    assert 'policy_node exited with code 2' in proc.stderr
+
+
+def test_params_file_is_read(tmp_path):
+    params = tmp_path / 'policy.yaml'
+    params.write_text('/**/policy_node:\n  ros__parameters:\n'
+                      f'    checkpoint: {tmp_path / "from_yaml.safetensors"}\n')
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.policy_node', '--ros-args',
+                           '--params-file', str(params)], env=ros_environment(),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and 'from_yaml.safetensors does not exist' in proc.stderr

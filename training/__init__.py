@@ -1,0 +1,1 @@
+"""Distributional NCE and its baselines: networks, losses, replay, trainer, evaluation."""

@@ -1,0 +1,29 @@
+"""Evaluation with the policy mode; an episode succeeds if any of its steps succeeds."""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+
+def evaluate(env, act: Callable[[np.ndarray], np.ndarray], episodes: int,
+             seed: int) -> dict[str, float]:
+    """Run ``episodes`` full episodes; ``act`` maps a batch of observations to actions."""
+    successes, steps_to_goal, final_distance = [], [], []
+    for episode in range(episodes):
+        obs, info = env.reset(seed=seed + episode)
+        first_success = 0 if info['is_success'] else None
+        step, done = 0, False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(act(obs[None])[0])
+            step += 1
+            if info['is_success'] and first_success is None:
+                first_success = step
+            done = terminated or truncated
+        successes.append(first_success is not None)
+        if first_success is not None:
+            steps_to_goal.append(first_success)
+        final_distance.append(env.goal_distance())
+    return {'success': float(np.mean(successes)),
+            'steps_to_goal': float(np.mean(steps_to_goal)) if steps_to_goal else float('nan'),
+            'final_distance': float(np.mean(final_distance))}
