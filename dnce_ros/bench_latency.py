@@ -37,7 +37,7 @@ class RoundTripClient(Node):
 
 
 def run_latency_bench(task: str = 'fetch_reach', rounds: int = 2000, warmup: int = 200,
-                      checkpoint: str = '') -> dict:
+                      checkpoint: str = '', log_dir=None) -> dict:
     spec = get_spec(task)
     env = ros_environment()
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
@@ -45,8 +45,8 @@ def run_latency_bench(task: str = 'fetch_reach', rounds: int = 2000, warmup: int
     rtt = {t: [] for t in targets}
     with ProcessGroup() as group:
         group.start('policy_node', {'task': task, 'checkpoint': checkpoint},
-                    namespace='/bench_policy', env=env)
-        group.start('echo_node', namespace='/bench_echo', env=env)
+                    namespace='/bench_policy', env=env, log_dir=log_dir)
+        group.start('echo_node', namespace='/bench_echo', env=env, log_dir=log_dir)
         rclpy.init()
         client = RoundTripClient(targets)
         spin = lambda s: rclpy.spin_once(client, timeout_sec=s)  # noqa: E731

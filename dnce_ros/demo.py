@@ -35,7 +35,9 @@ class DemoClient(Node):
         self.create_subscription(JointState, 'action', self.on_action, messages.CONTROL_QOS)
 
     def on_observation(self, msg):
-        self.observed_at.setdefault(messages.stamp_key(msg.header.stamp), time.perf_counter_ns())
+        # A re-sent observation (same stamp) restarts the clock: the latency is the policy's
+        # answer to the copy it received, not discovery delays before it.
+        self.observed_at[messages.stamp_key(msg.header.stamp)] = time.perf_counter_ns()
 
     def on_action(self, msg):
         sent = self.observed_at.pop(messages.stamp_key(msg.header.stamp), None)

@@ -38,6 +38,8 @@ class NodeProcess:
         self.name = executable + (namespace.replace('/', '_') if namespace else '')
         cmd = [sys.executable, '-m', MODULES[executable], '--ros-args']
         for key, value in (params or {}).items():
+            if value is None or value == '':
+                continue  # the node's default; rcl cannot parse an empty override
             if isinstance(value, bool):
                 value = str(value).lower()
             cmd += ['-p', f'{key}:={value}']

@@ -37,8 +37,16 @@ class FetchTask(GoalTask):
 
     def _step_sim(self, action):
         # The wrapped env's own goal is kept equal to ours so that its target site renders there.
-        self._env.goal = self._goal_position.copy()
-        self._env.step(action.astype(np.float64))
+        env = self._env
+        env.goal = self._goal_position.copy()
+        # The body of MujocoRobotEnv.step minus its observation and reward: its observation
+        # costs as much as the physics (a Python loop over every joint), and _state computes
+        # the same one right after. The action is already clipped to [-1, 1].
+        env._set_action(action.astype(np.float64))
+        env._mujoco_step(action)
+        env._step_callback()
+        if env.render_mode == 'human':
+            env.render()
 
     def _state(self):
         return self._env._get_obs()['observation'].astype(np.float64)
@@ -51,7 +59,8 @@ class FetchTask(GoalTask):
         self._env.goal = self._goal_position.copy()
 
     def ee_position(self):
-        return self._env._utils.get_site_xpos(self._env.model, self._env.data, 'robot0:grip').copy()
+        env = self._env
+        return env._utils.get_site_xpos(env.model, env.data, 'robot0:grip').copy()
 
     def joint_states(self):
         utils, model, data = self._env._utils, self._env.model, self._env.data
@@ -87,7 +96,8 @@ class FetchReachTask(FetchTask):
 
 
 class FetchPushTask(FetchTask):
-    """FetchPush-v4: its fingers are blocked (closed), as in the paper, so the block is pushed.
+    """
+    FetchPush-v4: its fingers are blocked (closed), as in the paper, so the block is pushed.
 
     gymnasium-robotics builds FetchPush with ``block_gripper=True``: the gripper action is
     ignored and the finger joints are pinned at zero after every step.

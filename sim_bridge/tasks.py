@@ -1,4 +1,5 @@
-"""The task registry: every fact about a task lives here, and nowhere else.
+"""
+The task registry: every fact about a task lives here, and nowhere else.
 
 A task is a gymnasium env whose observation is ``[state, goal]``; the goal half has the state's
 shape, as in the official contrastive RL code, so a future state relabelled into a goal (the
@@ -167,7 +168,8 @@ class TaskSpec:
 
 
 class GoalTask(gym.Env, abc.ABC):
-    """A goal-reaching task with the hooks the sim_bridge node needs.
+    """
+    A goal-reaching task with the hooks the sim_bridge node needs.
 
     Subclasses build the simulator and implement the ``_``-methods; the observation layout,
     goal handling and success rule are shared so that every task behaves the same way.
@@ -241,7 +243,7 @@ class GoalTask(gym.Env, abc.ABC):
         return self.goal_distance() < self.spec_.success_threshold
 
     def state_vector(self) -> np.ndarray:
-        """The task's state vector, labelled by ``spec.state_labels`` (also for image tasks)."""
+        """Return the state vector, labelled by ``spec.state_labels`` (also for image tasks)."""
         return self._state()
 
     def observation(self) -> np.ndarray:

@@ -202,3 +202,19 @@ def test_params_file_is_read(tmp_path):
                            '--params-file', str(params)], env=ros_environment(),
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and 'from_yaml.safetensors does not exist' in proc.stderr
+
+
+def test_realtime_mode_reaches_a_goal_at_a_fixed_rate(tmp_path):
+    env = ros_environment()
+    with ProcessGroup() as group:
+        group.start('sim_bridge', {'task': 'fetch_reach', 'mode': 'realtime', 'rate': 50.0},
+                    env=env, log_dir=tmp_path)
+        group.start('policy_node', {'task': 'fetch_reach'}, env=env, log_dir=tmp_path)
+        client = DemoClient()
+        try:
+            wait_for_graph(client, group)
+            results = run_goals(client, group, sample_goals('fetch_reach', 3, seed=7))
+        finally:
+            client.destroy_node()
+    # One action of delay (the sim holds the latest answer) does not stop a reach.
+    assert all(r['success'] for r in results), results

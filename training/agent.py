@@ -1,19 +1,31 @@
-"""
-Distributional NCE actor-critic: one gradient step on the critic, then one on the actor.
+"""Goal-conditioned actor-critic agents: Distributional NCE and the paper's baselines.
 
-Read top to bottom: ``update`` relabels a batch, applies the per-bin binary NCE loss (Eq. 3)
-to the critic, then trains the SAC actor on log Q (Eq. 12) with half of its goals swapped for
-goals of other rows ("random goals", Table 1).
+Read top to bottom: ``update`` relabels a batch, takes one gradient step on the critic with
+the loss of ``config.algo`` (one ``_critic_*`` method per algorithm family), then one SAC
+step on the actor, which maximises that critic's score of its own action with half of its
+goals swapped for goals of other rows ("random goals", Table 1). The algorithm names and
+what each needs live in ``training.algorithms``; the losses in ``training.losses``.
+
+Image tasks (a spec with ``image_shape``) get Atari-CNN networks and a learned entropy
+coefficient (target entropy 0, as the official code); state tasks use ``config.alpha``.
 """
 from __future__ import annotations
+
+import contextlib
+import copy
 
 import numpy as np
 import torch
 
 from sim_bridge.tasks import TaskSpec
-from training import losses, quantities
+from training import algorithms, losses, quantities
 from training.config import TrainConfig
-from training.networks import DistributionalCritic, TanhGaussianActor
+from training.networks import DistributionalCritic, LogAlpha, TanhGaussianActor, TwinCritic
+from training.replay import EpisodeReplay
+from training.transitions import sample_with_steps
+
+TARGET_ENTROPY = 0.0   # for the learned alpha of image tasks (official contrastive RL code)
+C_LEARNING_MAX_WEIGHT = 20.0
 
 
 def pick_device(name: str | None = None) -> torch.device:
@@ -25,17 +37,66 @@ def pick_device(name: str | None = None) -> torch.device:
     return device
 
 
+@contextlib.contextmanager
+def frozen(module: torch.nn.Module):
+    """No parameter gradients for ``module`` (gradients still flow through it to inputs)."""
+    module.requires_grad_(False)
+    try:
+        yield
+    finally:
+        module.requires_grad_(True)
+
+
 class Agent:
     def __init__(self, spec: TaskSpec, config: TrainConfig, device: torch.device):
         self.spec, self.config, self.device = spec, config, device
-        self.actor = TanhGaussianActor(spec.obs_dim, spec.action_dim, config.hidden).to(device)
-        self.critic = DistributionalCritic(spec.state_dim, spec.action_dim, spec.state_dim,
-                                           config.bins, config.repr_dim, config.hidden).to(device)
+        self.algo = algorithms.get(config.algo)
+        image_shape = getattr(spec, 'image_shape', None)
+        self.image_shape = tuple(image_shape) if image_shape else None
+        self.actor = TanhGaussianActor(spec.obs_dim, spec.action_dim, config.hidden,
+                                       self.image_shape).to(device)
+        bins = config.bins if self.algo.distributional else 1
+
+        def make_critic():
+            return DistributionalCritic(spec.state_dim, spec.action_dim, spec.state_dim, bins,
+                                        config.repr_dim, config.hidden, self.image_shape)
+
+        self.critic = (TwinCritic(make_critic) if self.algo.temporal_difference
+                       else make_critic()).to(device)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(),
                                                 lr=config.learning_rate, fused=True)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(),
                                                  lr=config.learning_rate, fused=True)
+        self.target_critic = None
+        if self.algo.temporal_difference:
+            self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = self.alpha_optimizer = None
+        if self.image_shape is not None:
+            self.log_alpha = LogAlpha().to(device)
+            self.alpha_optimizer = torch.optim.Adam(self.log_alpha.parameters(),
+                                                    lr=config.learning_rate)
         self.updates = 0
+
+    # -- what the trainer and checkpoints need besides actor and critic --------------------
+    def extra_modules(self) -> dict[str, torch.nn.Module]:
+        """Modules to checkpoint besides 'actor' and 'critic' (empty for DNCE)."""
+        extra = {}
+        if self.target_critic is not None:
+            extra['target_critic'] = self.target_critic
+        if self.log_alpha is not None:
+            extra['log_alpha'] = self.log_alpha
+        return extra
+
+    def extra_optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {} if self.alpha_optimizer is None else {'log_alpha': self.alpha_optimizer}
+
+    def sample_batch(self, replay: EpisodeReplay, rng: np.random.Generator) -> dict:
+        """A training batch with whatever later steps this algorithm needs."""
+        cfg = self.config
+        if not self.algo.needs_next_steps:
+            return replay.sample(cfg.batch_size, cfg.gamma, rng)
+        max_step = cfg.bins - 1 if self.algo.consistency == 'multi_step' else 1
+        return sample_with_steps(replay, cfg.batch_size, cfg.gamma, rng, max_step)
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         with torch.no_grad():
@@ -46,45 +107,153 @@ class Agent:
     def to_tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         out = {}
         for key, value in batch.items():
-            dtype = torch.float32 if value.dtype.kind == 'f' else None
+            dtype = torch.float32 if value.dtype.kind in 'fu' else None
             out[key] = torch.as_tensor(value, dtype=dtype, device=self.device)
         return out
 
     def relabel(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         batch = dict(batch)
         batch['goal'] = self.spec.goal_from_state(batch['future_state'])
+        if self.algo.temporal_difference:
+            batch['next_goal'] = self.spec.goal_from_state(batch['next_state'])
         return batch
 
-    def update(self, batch: dict[str, np.ndarray]) -> dict[str, float]:
-        cfg = self.config
-        b = self.to_tensors(self.relabel(batch))
-        bins = quantities.bin_of_offset(b['offset'], cfg.bins)
+    @property
+    def alpha(self) -> float | torch.Tensor:
+        if self.log_alpha is None:
+            return self.config.alpha
+        return self.log_alpha.value.exp().detach()
 
-        # Critic: binary NCE per bin on hindsight-relabelled goals (Alg. 1, Eq. 3).
-        sa_repr, g_repr = self.critic.encode(b['state'], b['action'], b['goal'])
-        own_bin = self.critic.own_bin_logits(sa_repr, g_repr, bins)
-        critic_loss = losses.dnce_critic_loss(own_bin)
+    # -- one update ------------------------------------------------------------------------
+    def update(self, batch: dict[str, np.ndarray]) -> dict[str, float]:
+        """One critic step then one actor step; metrics as floats (may be NaN, never raises).
+
+        ``critic_accuracy`` is the critic's accuracy at its own training task: the positive
+        ranked first among the batch's goals (NCE family, C-learning), the true bin
+        (distance classifier) or the rounded distance (MC regression).
+        """
+        needed = {'next_state'} if self.algo.temporal_difference else set()
+        needed |= {'mid_state', 'mid_action', 'mid_offset', 'mid_valid'} if (
+            self.algo.consistency) else set()
+        if not needed <= set(batch):
+            raise KeyError(f'algo {self.algo.name!r} needs batches from Agent.sample_batch '
+                           f'(missing {sorted(needed - set(batch))})')
+        b = self.to_tensors(self.relabel(batch))
+        critic_step = getattr(self, '_critic_' + {
+            'dnce_tc': 'dnce', 'dnce_tc1': 'dnce'}.get(self.algo.name, self.algo.name))
+        critic_loss, metrics = critic_step(b)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
+        if self.target_critic is not None:
+            # EMA target (rate tau), as optax.incremental_update in the official code.
+            torch._foreach_lerp_(list(self.target_critic.parameters()),
+                                 list(self.critic.parameters()), self.config.tau)
+        metrics['critic_loss'] = critic_loss.item()
+        metrics.update(self._actor_step(b))
+        self.updates += 1
+        return metrics
 
-        # Actor: maximise log Q (Eq. 12) at its own actions; half the goals come from other rows.
+    def _critic_dnce(self, b):
+        """Binary NCE per bin (Alg. 1, Eq. 3) [+ temporal consistency, Eq. 14 / 18]."""
+        cfg = self.config
+        bins = quantities.bin_of_offset(b['offset'], cfg.bins)
+        own_bin, g_repr = self.critic.own_bin_forward(b['state'], b['action'], b['goal'], bins)
+        loss = losses.dnce_critic_loss(own_bin)
+        metrics = {'critic_accuracy': self._top1(own_bin)}
+        if self.algo.consistency:
+            # Target from the same goal k steps later, with the replay's recorded a_{t+k}
+            # (the critic models the average hindsight-relabelled policy of the replay).
+            steps = b['mid_offset']
+            valid = b['mid_valid'] & quantities.consistency_valid(b['offset'], steps, cfg.bins)
+            with torch.no_grad():
+                future = self.critic.diagonal_logits(
+                    self.critic.encode_sa(b['mid_state'], b['mid_action']), g_repr)
+                target = quantities.consistency_target(future, bins, steps, cfg.gamma)
+            consistency = losses.temporal_consistency_loss(own_bin.diagonal(), target, valid)
+            loss = loss + cfg.consistency_weight * consistency
+            metrics['consistency_loss'] = consistency.item()
+        return loss, metrics
+
+    def _critic_cnce(self, b):
+        logits = self.critic(b['state'], b['action'], b['goal'])[..., 0]
+        return losses.cnce_critic_loss(logits), {'critic_accuracy': self._top1(logits)}
+
+    def _critic_ensemble(self, b):
+        logits = self.critic(b['state'], b['action'], b['goal'])
+        return (losses.ensemble_critic_loss(logits),
+                {'critic_accuracy': self._top1(logits.mean(-1))})
+
+    def _critic_c_learning(self, b):
+        """C-learning as the official code: positives s_{t+1}, random goals = other rows'."""
+        logits = self.critic.pairwise(b['state'], b['action'], b['next_goal'])
+        rows = torch.arange(logits.shape[0], device=self.device)
+        other = rows.roll(-1)  # row i's random goal is row i+1's next state
+        random_goal = b['next_goal'][other]
+        with torch.no_grad():
+            next_obs = torch.cat([b['next_state'], random_goal], dim=-1)
+            next_action = self.actor.sample(next_obs)[0]
+            next_logits = self.target_critic.diagonal(b['next_state'], next_action, random_goal)
+            # w = C'/(1-C') of the smaller twin, = exp(min logit); clipped to [0, 20].
+            weight = next_logits.min(-1).values.exp().clamp(max=C_LEARNING_MAX_WEIGHT)
+        loss = losses.c_learning_critic_loss(logits[rows, rows], logits[rows, other], weight,
+                                             self.config.gamma)
+        return loss, {'critic_accuracy': self._top1(logits.mean(-1)),
+                      'td_weight': weight.mean().item()}
+
+    def _critic_mc_regression(self, b):
+        critic = self.critic
+        predicted = critic.diagonal_logits(*critic.encode(b['state'], b['action'], b['goal']))
+        predicted = predicted[..., 0]
+        hit = (predicted.detach().round() == b['offset']).float().mean().item()
+        return losses.mc_regression_loss(predicted, b['offset']), {'critic_accuracy': hit}
+
+    def _critic_distance_classifier(self, b):
+        bins = quantities.bin_of_offset(b['offset'], self.config.bins)
+        critic = self.critic
+        logits = critic.diagonal_logits(*critic.encode(b['state'], b['action'], b['goal']))
+        hit = (logits.detach().argmax(-1) == bins).float().mean().item()
+        return losses.distance_classifier_loss(logits, bins), {'critic_accuracy': hit}
+
+    def _top1(self, logits: torch.Tensor) -> float:
+        rows = torch.arange(logits.shape[0], device=logits.device)
+        return (logits.detach().argmax(1) == rows).float().mean().item()
+
+    def _actor_score(self, state, action, goal) -> torch.Tensor:
+        """What the actor maximises, per row: log Q, or minus a distance."""
+        name, critic = self.algo.name, self.critic
+        if name == 'c_learning':
+            return critic.diagonal(state, action, goal).min(-1).values  # twin-Q min
+        diagonal = critic.diagonal_logits(*critic.encode(state, action, goal))
+        if name in ('dnce', 'dnce_tc', 'dnce_tc1', 'cnce'):
+            return quantities.log_q(diagonal, self.config.gamma)  # Eq. 12 (h = 1: the logit)
+        if name == 'ensemble':
+            return diagonal.mean(-1)  # every head estimates the same log Q (+ a constant)
+        if name == 'mc_regression':
+            return -diagonal[..., 0]
+        if name == 'distance_classifier':
+            return -quantities.expected_bin_distance(torch.softmax(diagonal, -1))
+        raise AssertionError(name)
+
+    def _actor_step(self, b) -> dict[str, float]:
+        cfg = self.config
         goal = b['goal']
-        swap = torch.rand(goal.shape[0], device=self.device) < cfg.actor_random_goal_ratio
+        # Random numbers from the CPU generator: CUDA and CPU runs draw the same ones.
+        swap = (torch.rand(goal.shape[0]) < cfg.actor_random_goal_ratio).to(self.device)
         goal = torch.where(swap[:, None], goal.roll(1, dims=0), goal)
         action, log_prob = self.actor.sample(torch.cat([b['state'], goal], dim=-1))
-        self.critic.requires_grad_(False)
-        diagonal = self.critic.diagonal_logits(*self.critic.encode(b['state'], action, goal))
-        self.critic.requires_grad_(True)
-        actor_loss = losses.goal_conditioned_actor_loss(
-            quantities.log_q(diagonal, cfg.gamma), log_prob, cfg.alpha)
+        with frozen(self.critic):
+            score = self._actor_score(b['state'], action, goal)
+        alpha = self.alpha
+        actor_loss = losses.goal_conditioned_actor_loss(score, log_prob, alpha)
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_optimizer.step()
-
-        self.updates += 1
-        with torch.no_grad():
-            accuracy = (own_bin.argmax(1) == torch.arange(len(bins), device=self.device))
-        return {'critic_loss': critic_loss.item(), 'actor_loss': actor_loss.item(),
-                'critic_accuracy': accuracy.float().mean().item(),
-                'entropy': -log_prob.mean().item()}
+        metrics = {'actor_loss': actor_loss.item(), 'entropy': -log_prob.mean().item()}
+        if self.log_alpha is not None:
+            loss = losses.alpha_loss(self.log_alpha.value, log_prob, TARGET_ENTROPY)
+            self.alpha_optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.alpha_optimizer.step()
+            metrics['alpha'] = float(alpha)
+        return metrics

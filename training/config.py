@@ -62,6 +62,9 @@ class TrainConfig:
             raise ValueError('actor_random_goal_ratio must be in [0, 1]')
         if self.min_replay > self.replay_capacity:
             raise ValueError('min_replay cannot exceed replay_capacity')
+        # Algorithm names and their requirements live in one registry.
+        from training import algorithms
+        algorithms.validate_config(self)
 
     def to_dict(self) -> dict:
         values = dataclasses.asdict(self)

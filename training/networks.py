@@ -1,10 +1,11 @@
-"""Critic and actor networks of the paper (App. E, Alg. 2)."""
+"""Critic and actor networks of the paper (App. E, Alg. 2), for state and image tasks."""
 from __future__ import annotations
 
 import math
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
@@ -16,27 +17,64 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-class DistributionalCritic(nn.Module):
+class AtariTorso(nn.Module):
+    """The Atari CNN (Mnih et al. 2015; paper App. E): 32 8x8/4, 64 4x4/2, 64 3x3/1, ReLU.
+
+    Takes images (B, H, W, C) or flattened (B, H*W*C) with values in [0, 255] (uint8 or
+    float) and returns flat features (B, ``out_dim``); the dense layers that follow are the
+    MLPs of the critic and actor, as in the official code (acme's AtariTorso + MLP).
     """
-    Alg. 2: sa- and g-encoders whose per-bin inner products are the classifier logits.
+
+    def __init__(self, image_shape: tuple[int, int, int]):
+        super().__init__()
+        self.image_shape = tuple(int(v) for v in image_shape)
+        height, width, channels = self.image_shape
+        self.convs = nn.Sequential(
+            nn.Conv2d(channels, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Flatten())
+        with torch.no_grad():
+            self.out_dim = self.convs(torch.zeros(1, channels, height, width)).shape[1]
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.reshape(-1, *self.image_shape).permute(0, 3, 1, 2)
+        return self.convs(x.float() / 255.0)
+
+
+class DistributionalCritic(nn.Module):
+    """Alg. 2: sa- and g-encoders whose per-bin inner products are the classifier logits.
 
     ``logits[i, j, k]`` is the logit that goal ``j`` is reached exactly ``k+1`` steps after
     ``(s_i, a_i)`` (the last bin: after ``h`` or more steps). ``bins=1`` is the contrastive NCE
-    critic.
+    critic. ``image_shape`` (H, W, C) puts one Atari CNN, shared by states and goals as in the
+    official code, in front of both encoders; states and goals are then flattened images.
     """
 
     def __init__(self, state_dim: int, action_dim: int, goal_dim: int, bins: int,
-                 repr_dim: int = 64, hidden: tuple[int, ...] = (256, 256)):
+                 repr_dim: int = 64, hidden: tuple[int, ...] = (256, 256),
+                 image_shape: tuple[int, int, int] | None = None):
         super().__init__()
         self.bins, self.repr_dim = bins, repr_dim
+        if image_shape is not None:
+            self.cnn = AtariTorso(image_shape)
+            state_dim = goal_dim = self.cnn.out_dim
         self.sa_encoder = mlp(state_dim + action_dim, hidden, repr_dim * bins)
         self.g_encoder = mlp(goal_dim, hidden, repr_dim * bins)
 
+    def _features(self, x: torch.Tensor) -> torch.Tensor:
+        return self.cnn(x) if hasattr(self, 'cnn') else x
+
+    def encode_sa(self, state, action):
+        sa = self.sa_encoder(torch.cat([self._features(state), action], dim=-1))
+        return sa.view(-1, self.bins, self.repr_dim)
+
+    def encode_g(self, goal):
+        return self.g_encoder(self._features(goal)).view(-1, self.bins, self.repr_dim)
+
     def encode(self, state, action, goal):
         """Representations (batch, h, repr_dim) of state-action pairs and of goals."""
-        sa = self.sa_encoder(torch.cat([state, action], dim=-1))
-        g = self.g_encoder(goal)
-        return (sa.view(-1, self.bins, self.repr_dim), g.view(-1, self.bins, self.repr_dim))
+        return self.encode_sa(state, action), self.encode_g(goal)
 
     @staticmethod
     def pairwise_logits(sa_repr, g_repr):
@@ -50,29 +88,84 @@ class DistributionalCritic(nn.Module):
 
     @staticmethod
     def own_bin_logits(sa_repr, g_repr, bins):
-        """
-        ``pairwise_logits(sa, g)[i, j, bins[i]]`` for all i, j, as one dense matmul.
+        """``pairwise_logits(sa, g)[i, j, bins[i]]`` for all i, j, as one dense matmul.
 
         Row i's representation is zeroed outside its own bin, so the flat (h * repr_dim) inner
         product with every goal picks exactly bin ``bins[i]``: the B x B x h tensor of Alg. 2
         is never formed, and the work is one GEMM instead of h small batched ones.
         """
-        one_hot = torch.nn.functional.one_hot(bins, sa_repr.shape[1]).to(sa_repr.dtype)
+        one_hot = F.one_hot(bins, sa_repr.shape[1]).to(sa_repr.dtype)
         masked = (sa_repr * one_hot[:, :, None]).flatten(1)
         return masked @ g_repr.flatten(1).T
 
+    def own_bin_forward(self, state, action, goal, bins):
+        """``own_bin_logits`` of (s, a, g) and the goal representations, computed cheaply.
+
+        The critic loss of DNCE needs only bin ``bins[i]`` of row i's sa representation, so on
+        the CPU we group the rows by bin and compute, per bin, just that bin's 64 outputs of
+        the sa encoder's last layer and their products with every goal: ~1/h of the dense
+        work, in h small GEMMs. A GPU does the dense masked GEMM faster than h launches.
+        Returns ``(own_bin (B, B), g_repr (B, h, d))``; equal to ``own_bin_logits`` of
+        ``encode`` up to float rounding.
+        """
+        g_repr = self.encode_g(goal)
+        features = self.sa_encoder[:-1](torch.cat([self._features(state), action], dim=-1))
+        head = self.sa_encoder[-1]
+        if features.device.type != 'cpu':
+            sa_repr = head(features).view(-1, self.bins, self.repr_dim)
+            return self.own_bin_logits(sa_repr, g_repr, bins), g_repr
+        order = torch.argsort(bins, stable=True)
+        counts = torch.bincount(bins, minlength=self.bins).tolist()
+        # split/unbind (not indexing in the loop) so the backward is one cat, not h scatters.
+        weights = head.weight.split(self.repr_dim)
+        biases = head.bias.split(self.repr_dim)
+        goals = g_repr.unbind(1)
+        blocks = []
+        for k, rows in enumerate(features[order].split(counts)):
+            if len(rows):
+                own = F.linear(rows, weights[k], biases[k])  # (n_k, d): bin k of these rows
+                blocks.append(own @ goals[k].T)              # (n_k, B)
+        return torch.cat(blocks)[torch.argsort(order)], g_repr
+
     def forward(self, state, action, goal):
         return self.pairwise_logits(*self.encode(state, action, goal))
+
+
+class TwinCritic(nn.Module):
+    """Two independent critics (the twin-Q trick of C-learning); logits stacked last."""
+
+    def __init__(self, make_critic):
+        super().__init__()
+        self.q1, self.q2 = make_critic(), make_critic()
+
+    def pairwise(self, state, action, goal) -> torch.Tensor:
+        """(B, B, 2): the single-bin logits of each twin for every (row, goal) pair."""
+        return torch.stack([q(state, action, goal)[..., 0] for q in (self.q1, self.q2)], -1)
+
+    def diagonal(self, state, action, goal) -> torch.Tensor:
+        """(B, 2): the matched pairs only."""
+        return torch.stack([q.diagonal_logits(*q.encode(state, action, goal))[..., 0]
+                            for q in (self.q1, self.q2)], -1)
 
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 class TanhGaussianActor(nn.Module):
-    """SAC policy pi(a | s, g): a Gaussian squashed by tanh into the [-1, 1] action box."""
+    """SAC policy pi(a | s, g): a Gaussian squashed by tanh into the [-1, 1] action box.
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...] = (256, 256)):
+    ``image_shape`` (H, W, C) of the state: the observation is then two flattened images
+    (state, goal); they are stacked along channels into an Atari CNN (as the official code)
+    before the MLP ``torso``.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...] = (256, 256),
+                 image_shape: tuple[int, int, int] | None = None):
         super().__init__()
+        if image_shape is not None:
+            height, width, channels = image_shape
+            self.cnn = AtariTorso((height, width, 2 * channels))
+            obs_dim = self.cnn.out_dim
         layers: list[nn.Module] = []
         width = obs_dim
         for size in hidden:
@@ -82,8 +175,15 @@ class TanhGaussianActor(nn.Module):
         self.mean = nn.Linear(width, action_dim)
         self.log_std = nn.Linear(width, action_dim)
 
+    def _features(self, obs):
+        if not hasattr(self, 'cnn'):
+            return obs
+        height, width, channels = self.cnn.image_shape
+        state, goal = obs.reshape(-1, 2, height, width, channels // 2).unbind(1)
+        return self.cnn(torch.cat([state, goal], dim=-1))
+
     def distribution(self, obs):
-        features = self.torso(obs)
+        features = self.torso(self._features(obs))
         log_std = self.log_std(features).clamp(LOG_STD_MIN, LOG_STD_MAX)
         return self.mean(features), log_std
 
@@ -91,13 +191,23 @@ class TanhGaussianActor(nn.Module):
         """Reparameterised action and its log-probability (with the tanh Jacobian)."""
         mean, log_std = self.distribution(obs)
         std = log_std.exp()
-        pre_tanh = mean + std * torch.randn_like(mean)
+        # Noise from the CPU generator, so a CUDA run draws the same numbers as a CPU run.
+        noise = torch.randn(mean.shape, dtype=mean.dtype).to(mean.device)
+        pre_tanh = mean + std * noise
         action = torch.tanh(pre_tanh)
         gauss_log_prob = (-0.5 * ((pre_tanh - mean) / std) ** 2 - log_std
                           - 0.5 * math.log(2 * math.pi)).sum(-1)
         # log(1 - tanh(x)^2) written stably as 2 (log 2 - x - softplus(-2x)).
-        log_det = (2 * (math.log(2) - pre_tanh - nn.functional.softplus(-2 * pre_tanh))).sum(-1)
+        log_det = (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
         return action, gauss_log_prob - log_det
 
     def mode(self, obs):
         return torch.tanh(self.distribution(obs)[0])
+
+
+class LogAlpha(nn.Module):
+    """The learned entropy coefficient of SAC, alpha = exp(value), for image tasks."""
+
+    def __init__(self, initial: float = 0.0):
+        super().__init__()
+        self.value = nn.Parameter(torch.tensor(float(initial)))

@@ -1,10 +1,12 @@
-"""
-Quantities derived from a distributional critic, as the paper defines them.
+"""Quantities derived from a distributional critic, as the paper defines them.
 
 Bins are 0-based here: bin ``k < h-1`` is "reached exactly ``k+1`` steps later" and bin ``h-1``
-is the catch-all "``h`` or more steps later" (Eq. 10-11).
+is the catch-all "``h`` or more steps later" (Eq. 10-11). Every function works on the last
+axis of its ``logits`` (any leading shape), on any device.
 """
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -15,8 +17,7 @@ def bin_of_offset(offset: torch.Tensor, bins: int) -> torch.Tensor:
 
 
 def horizon_prior(bins: int, gamma: float, dtype=torch.float32, device=None) -> torch.Tensor:
-    """
-    P(H = k) for H ~ Geom(gamma) on {1, 2, ...}, the last bin holding P(H >= h).
+    """P(H = k) for H ~ Geom(gamma) on {1, 2, ...}, the last bin holding P(H >= h).
 
     These are also the weights of Eq. 12: (1-gamma) gamma^(k-1) for k < h and gamma^(h-1)
     for the catch-all. They sum to one.
@@ -33,7 +34,7 @@ def ratios(logits: torch.Tensor) -> torch.Tensor:
 
 
 def log_q(logits: torch.Tensor, gamma: float) -> torch.Tensor:
-    """Return log of Eq. 12, Q = sum_k P(H=k) w_k, over the last (bin) axis; stable for large logits."""
+    """Log of Eq. 12, Q = sum_k P(H=k) w_k, over the last (bin) axis; stable for large logits."""
     log_prior = horizon_prior(logits.shape[-1], gamma, logits.dtype, logits.device).log()
     return torch.logsumexp(logits + log_prior, dim=-1)
 
@@ -49,7 +50,68 @@ def distance_distribution(logits: torch.Tensor, gamma: float) -> torch.Tensor:
     return torch.softmax(logits + log_prior, dim=-1)
 
 
+def expected_bin_distance(probs: torch.Tensor) -> torch.Tensor:
+    """Mean of a distribution over the bins in steps, the catch-all counted as h (Sec. 4.3).
+
+    Counting the catch-all as h steps makes this a lower bound on the true mean distance; the
+    paper notes the exact mean is ill-defined for goals that may never be reached.
+    """
+    steps = torch.arange(1, probs.shape[-1] + 1, dtype=probs.dtype, device=probs.device)
+    return (probs * steps).sum(-1)
+
+
 def expected_distance(logits: torch.Tensor, gamma: float) -> torch.Tensor:
     """Mean of Eq. 6 in steps, counting the catch-all bin as h steps (a lower bound)."""
-    steps = torch.arange(1, logits.shape[-1] + 1, dtype=logits.dtype, device=logits.device)
-    return (distance_distribution(logits, gamma) * steps).sum(-1)
+    return expected_bin_distance(distance_distribution(logits, gamma))
+
+
+# -- Temporal consistency (App. C) ---------------------------------------------------------
+#
+# For a row whose goal g = s_{t+H} fell in bin b and an intermediate step k < H, the Bayes
+# optimal ratios satisfy (Eq. 13, 17) w_b(s_t, a_t, g) = E[w_{b-k}(s_{t+k}, a_{t+k}, g)]: the
+# same goal, k steps closer. For the catch-all the identity needs more than one future bin.
+# Writing W_d for the exact d-step ratio, the catch-all is (Eq. 11)
+#     w_catch(t) = sum_{d >= h} (1-gamma) gamma^(d-h) W_d(t),
+# and W_d(t) = E[W_{d-k}(t+k)]. The offsets d-k run over {h-k, ..., h-1} (real bins of the
+# future step) and {h, h+1, ...} (its catch-all, whose weights gamma^k (1-gamma) gamma^(m-h)
+# sum to gamma^k w_catch(t+k)). So
+#     w_catch(t) = E[ sum_{m=h-k}^{h-1} (1-gamma) gamma^(m-h+k) w_m(t+k) + gamma^k w_catch(t+k) ],
+# i.e. Eq. 12's weights for k+1 bins applied to the last k+1 bins of the future step. The
+# target depends on k only, not on where H-k falls: the catch-all stands for every H >= h.
+# The identity exists only for k <= h-1 (for k >= h part of the catch-all lies before t+k).
+
+
+def consistency_valid(offset: torch.Tensor, steps: torch.Tensor, bins: int) -> torch.Tensor:
+    """Rows that have a consistency target: 1 <= k < H, and k <= h-1 in the catch-all."""
+    return (steps >= 1) & (steps < offset) & (steps <= bins - 1)
+
+
+def consistency_log_weights(own_bins: torch.Tensor, steps: torch.Tensor, bins: int,
+                            gamma: float, dtype=torch.float32) -> torch.Tensor:
+    """(B, h) log-weights over the future step's bins whose sum of w is the row's target.
+
+    A real bin b maps to the future bin b-k with weight 1; the catch-all maps to the last k+1
+    future bins with Eq. 12's weights for k+1 bins (see above). Rows without a valid target
+    get finite but meaningless weights; mask them with ``consistency_valid``.
+    """
+    j = torch.arange(bins, device=own_bins.device)[None, :]
+    k = steps[:, None]
+    never = torch.tensor(-math.inf, dtype=dtype, device=own_bins.device)
+    one = torch.zeros((), dtype=dtype, device=own_bins.device)  # log 1
+    real = torch.where(j == own_bins[:, None] - k, one, never)
+    lag = (j - (bins - 1 - k)).to(dtype)  # 0 .. k over the last k+1 bins
+    catch = torch.where(j == bins - 1, k.to(dtype) * math.log(gamma),
+                        math.log1p(-gamma) + lag * math.log(gamma))
+    catch = torch.where(lag >= 0, catch, never)
+    weights = torch.where((own_bins == bins - 1)[:, None], catch, real)
+    # Keep invalid rows finite: point them at their own bin.
+    own = torch.where(j == own_bins[:, None], one, never)
+    return torch.where(weights.isneginf().all(-1, keepdim=True), own, weights)
+
+
+def consistency_target(future_logits: torch.Tensor, own_bins: torch.Tensor,
+                       steps: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Target log-ratio log w for bin ``own_bins`` at time t from the (B, h) logits at t+k."""
+    log_w = consistency_log_weights(own_bins, steps, future_logits.shape[-1], gamma,
+                                    future_logits.dtype)
+    return torch.logsumexp(future_logits + log_w, dim=-1)

@@ -81,7 +81,8 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False,
             replay.load_state_dict(saved)
         if (out_dir / 'progress.csv').exists():
             with open(out_dir / 'progress.csv') as f:
-                rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+                rows = [{k: int(float(v)) if k in ('env_steps', 'updates') else float(v)
+                         for k, v in r.items()} for r in csv.DictReader(f)]
     agent.updates = counters['updates']
 
     envs = [tasks.make(config.task) for _ in range(config.num_envs)]

@@ -1,0 +1,72 @@
+"""`dnce train` end to end on a tiny budget: logs, checkpoints, resume, bad config."""
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from training import checkpoint
+from training.config import TrainConfig
+from training.trainer import train
+
+TINY = dict(task='fetch_reach', total_env_steps=400, min_replay=200, eval_every=200,
+            eval_episodes=2, num_envs=2, batch_size=16, hidden=(32, 32), repr_dim=8, bins=5,
+            replay_capacity=5000)
+
+
+def test_train_writes_logs_and_a_loadable_checkpoint_then_resumes(tmp_path):
+    summary = train(TrainConfig(**TINY), tmp_path, progress=False)
+    # Updates start with the step on which replay first holds min_replay transitions (200),
+    # one per env step after that: steps 200, 202, ..., 400 with two envs.
+    assert summary['env_steps'] == 400 and summary['updates'] == 202
+    rows = list(csv.DictReader(open(tmp_path / 'progress.csv')))
+    assert [int(r['env_steps']) for r in rows] == [200, 400]
+    assert np.isfinite(float(rows[-1]['critic_loss']))
+    assert (tmp_path / 'success.png').stat().st_size > 1000
+    tensors, meta = checkpoint.read(tmp_path / 'checkpoint.safetensors')
+    assert meta['task'] == 'fetch_reach' and meta['counters']['env_steps'] == 400
+    assert any(k.startswith('optim.critic.') for k in tensors)
+    before = tensors['actor.mean.weight'].clone()
+
+    resumed = train(TrainConfig(**{**TINY, 'total_env_steps': 600}), tmp_path, resume=True,
+                    progress=False)
+    assert resumed['env_steps'] == 600 and resumed['updates'] == 402
+    after, _ = checkpoint.read(tmp_path / 'checkpoint.safetensors')
+    assert not np.allclose(before.numpy(), after['actor.mean.weight'].numpy())
+    rows = list(csv.DictReader(open(tmp_path / 'progress.csv')))
+    assert [int(r['env_steps']) for r in rows] == [200, 400, 600]
+
+
+def test_resume_without_a_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(checkpoint.CheckpointError, match='does not exist'):
+        train(TrainConfig(**TINY), tmp_path, resume=True, progress=False)
+
+
+def test_cli_refuses_unknown_config_keys(tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('bins: 21\nlearning_rat: 0.1\n')
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli', 'train', '--config', str(bad),
+                           '--out', str(tmp_path / 'run')], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2
+    assert "unknown config keys ['learning_rat']" in proc.stderr
+
+
+def test_shipped_config_matches_table_1():
+    from dnce_ros.cli import _default_config
+    config = TrainConfig.from_yaml(_default_config())
+    table_1 = dict(bins=21, batch_size=256, learning_rate=3e-4, gamma=0.99, tau=0.005,
+                   hidden=(256, 256), repr_dim=64, actor_random_goal_ratio=0.5,
+                   replay_capacity=1_000_000, min_replay=10_000)
+    assert {k: getattr(config, k) for k in table_1} == table_1
+    assert config == TrainConfig()  # the YAML and the dataclass defaults agree
+
+
+def test_eval_cli_reports_success_of_the_shipped_checkpoint():
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli', 'eval', '--episodes', '3'],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result['episodes'] == 3 and 0.0 <= result['success'] <= 1.0

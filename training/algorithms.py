@@ -1,0 +1,81 @@
+"""The registry of algorithms: every name ``TrainConfig.algo`` accepts, and what each needs.
+
+``TrainConfig.validate`` calls ``validate_config`` so a bad combination is refused when the
+configuration is read, with a message that lists the valid values, instead of deep inside
+an update. This module imports nothing heavy, so a config can be checked without torch.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class Algorithm:
+    name: str
+    summary: str
+    # The critic has ``config.bins`` outputs (h >= 2: the last one is the catch-all);
+    # single-output algorithms ignore ``bins``.
+    distributional: bool = False
+    # Temporal consistency regulariser of App. C: '' (none), 'one_step' (Eq. 14, k = 1) or
+    # 'multi_step' (Eq. 18, 1 <= k < min(H, h)), mixed in with ``consistency_weight``.
+    consistency: str = ''
+    # TD learning from s_{t+1}: twin critics and an EMA target critic (rate ``tau``).
+    temporal_difference: bool = False
+
+    @property
+    def needs_next_steps(self) -> bool:
+        """Whether batches must carry s_{t+1} or (s_{t+k}, a_{t+k}) (``Agent.sample_batch``)."""
+        return bool(self.consistency) or self.temporal_difference
+
+
+ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
+    Algorithm('dnce', 'Distributional NCE: binary NCE per bin with a catch-all (Alg. 1, Eq. 3, '
+              '10)', distributional=True),
+    Algorithm('dnce_tc', 'Distributional NCE + multi-step temporal consistency (Eq. 18, '
+              'App. C.1)', distributional=True, consistency='multi_step'),
+    Algorithm('dnce_tc1', 'Distributional NCE + 1-step temporal consistency (Eq. 14)',
+              distributional=True, consistency='one_step'),
+    Algorithm('cnce', 'Contrastive NCE (Eysenbach et al. 2022): one bin, sigmoid BCE over the '
+              'B x B logits'),
+    Algorithm('c_learning', 'C-learning (Eysenbach et al. 2020): TD classifier, twin Q, EMA '
+              'target, clipped importance weights', temporal_difference=True),
+    Algorithm('mc_regression', 'Monte Carlo distance regression (Sec. 4): regress the steps to '
+              'the relabelled goal, act by minimising it'),
+    Algorithm('distance_classifier', 'Distance classifier (Sec. 4.3): softmax over the bins, '
+              'act by the expected distance', distributional=True),
+    Algorithm('ensemble', 'Last-layer ensemble (App. D.3): the distributional critic trained '
+              'with the contrastive NCE loss in every bin', distributional=True),
+)}
+
+
+def get(name: str) -> Algorithm:
+    try:
+        return ALGORITHMS[name]
+    except KeyError:
+        raise ValueError(f'unknown algo {name!r}; valid values: '
+                         f'{", ".join(ALGORITHMS)}') from None
+
+
+def validate_config(config) -> None:
+    """Refuse algorithm settings that cannot work, saying which values would."""
+    algo = get(config.algo)
+    if algo.distributional and config.bins < 2:
+        raise ValueError(f'algo {algo.name!r} needs bins >= 2 (the last bin is the catch-all, '
+                         f'Eq. 10), got bins={config.bins}; for a single-bin critic use algo '
+                         f"'cnce'")
+    consistent = [a.name for a in ALGORITHMS.values() if a.consistency]
+    if config.consistency_weight < 0:
+        raise ValueError(f'consistency_weight must be >= 0, got {config.consistency_weight}')
+    if config.consistency_weight > 0 and not algo.consistency:
+        raise ValueError(f'consistency_weight={config.consistency_weight} needs a distributional '
+                         f'critic trained with temporal consistency, i.e. algo one of '
+                         f'{", ".join(consistent)}; algo {algo.name!r} has none (set '
+                         f'consistency_weight: 0)')
+    if algo.consistency and config.consistency_weight <= 0:
+        raise ValueError(f'algo {algo.name!r} mixes in the consistency loss with '
+                         f'consistency_weight > 0 (e.g. 1.0), got {config.consistency_weight}; '
+                         f"without it use algo 'dnce'")
+    if not 0.0 < config.tau <= 1.0:
+        raise ValueError(f'tau must be in (0, 1], got {config.tau}')
+    if config.alpha < 0:
+        raise ValueError(f'alpha must be >= 0, got {config.alpha}')

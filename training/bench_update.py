@@ -1,0 +1,195 @@
+"""``dnce bench update``: updates/s of every algorithm beside a literal Alg. 1, in one run.
+
+Each entry is one critic + actor update at Table 1 sizes (batch 256, h = 21, (256, 256) MLPs,
+repr_dim 64) on fetch_reach dimensions (state/goal 10, action 4), from batches sampled
+beforehand out of a synthetic replay (sampling is not timed). Entries are timed in
+interleaved rounds so that drift in the machine's load hits all of them alike; the figure is
+the median over rounds. FLOPs per update are counted by ``torch.utils.flop_counter`` (the
+matrix products actually executed, forward and backward) and turned into achieved GFLOP/s,
+compared with a dense 2048^3 matmul timed in the same rounds.
+
+Run: ``python -m training.bench_update`` (prints a table, then one JSON line, ratios first).
+"""
+from __future__ import annotations
+
+import json
+import statistics
+import time
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+from torch.utils.flop_counter import FlopCounterMode
+
+from sim_bridge.tasks import get_spec
+from training import algorithms, quantities
+from training.agent import Agent, frozen, pick_device
+from training.config import TrainConfig
+from training.networks import DistributionalCritic, TanhGaussianActor
+from training.replay import EpisodeReplay
+
+TARGETS = {'dnce_vs_literal': 2.5, 'dnce_vs_matmul': 0.5, 'consistency_overhead': 0.4}
+
+
+class LiteralAlg1:
+    """Alg. 1 transcribed literally: (B, B, h) logits and a full BCE in the critic, and the
+    (B, B, h) classifier formed again in the actor, Q = sum(gamma^k exp(logits)), loss
+    -Q.mean(). Same networks, optimizers and goal swapping as ``Agent``; a speed reference.
+    """
+
+    def __init__(self, spec, config: TrainConfig, device: torch.device):
+        self.config, self.device, self.spec = config, device, spec
+        self.actor = TanhGaussianActor(spec.obs_dim, spec.action_dim, config.hidden).to(device)
+        self.critic = DistributionalCritic(spec.state_dim, spec.action_dim, spec.state_dim,
+                                           config.bins, config.repr_dim, config.hidden).to(device)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(),
+                                                lr=config.learning_rate, fused=True)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(),
+                                                 lr=config.learning_rate, fused=True)
+
+    def update(self, batch):
+        cfg, h = self.config, self.config.bins
+        to = {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}
+        state, action = to['state'], to['action']
+        goal = torch.as_tensor(self.spec.goal_from_state(batch['future_state']),
+                               device=self.device)
+        dt = quantities.bin_of_offset(to['offset'], h)
+
+        logits = self.critic(state, action, goal)  # (batch_size, batch_size, h)
+        eye = torch.eye(len(dt), device=self.device)
+        labels = eye[:, :, None] * F.one_hot(dt, h).to(logits.dtype)[:, None, :]
+        critic_loss = F.binary_cross_entropy_with_logits(logits, labels)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optimizer.step()
+
+        swap = (torch.rand(len(dt)) < cfg.actor_random_goal_ratio).to(self.device)
+        goal = torch.where(swap[:, None], goal.roll(1, dims=0), goal)
+        new_action, _ = self.actor.sample(torch.cat([state, goal], dim=-1))
+        with frozen(self.critic):
+            logits = self.critic(state, new_action, goal)  # (batch_size, batch_size, h)
+        discount = cfg.gamma ** torch.arange(h, device=self.device, dtype=logits.dtype)
+        q = (discount * logits.exp()).sum(-1)  # (batch_size, batch_size)
+        actor_loss = -q.mean()
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_optimizer.step()
+        return {'critic_loss': critic_loss.item(), 'actor_loss': actor_loss.item()}
+
+
+def _synthetic_replay(spec, rng, episodes: int = 300, steps: int = 50) -> EpisodeReplay:
+    replay = EpisodeReplay(spec.state_dim, spec.action_dim, episodes * (steps + 1))
+    for _ in range(episodes):
+        states = np.cumsum(rng.normal(0, 0.05, (steps + 1, spec.state_dim)), 0)
+        replay.add_episode(states.astype(np.float32),
+                           rng.uniform(-1, 1, (steps, spec.action_dim)).astype(np.float32))
+    return replay
+
+
+def _config(algo: str, batch_size: int) -> TrainConfig:
+    consistency = bool(algorithms.get(algo).consistency)
+    config = TrainConfig(algo=algo, batch_size=batch_size,
+                         consistency_weight=1.0 if consistency else 0.0)
+    config.validate()
+    return config
+
+
+def _sync(device):
+    if device.type == 'cuda':
+        torch.cuda.synchronize()
+
+
+def _rate(step, seconds: float, device) -> float:
+    """Calls of ``step`` per second over at least ``seconds`` (and at least 2 calls)."""
+    calls, start = 0, time.perf_counter()
+    while True:
+        step()
+        calls += 1
+        _sync(device)
+        elapsed = time.perf_counter() - start
+        if calls >= 2 and elapsed >= seconds:
+            return calls / elapsed
+
+
+def run_update_bench(batch_size: int = 256, seconds: float = 1.0, rounds: int = 3,
+                     algos: tuple[str, ...] | None = None, device: str | None = None,
+                     threads: int | None = None, show: bool = True) -> dict:
+    """Measure and print; returns the figures, ratios first (see module docstring).
+
+    ``threads`` sets torch's intra-op threads for the run (default: leave as is); on a
+    machine that is busy with other work, 1 thread gives far steadier figures.
+    """
+    if threads:
+        torch.set_num_threads(threads)
+    dev = pick_device(device)
+    spec = get_spec('fetch_reach')
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    replay = _synthetic_replay(spec, rng)
+    names = list(algos or algorithms.ALGORITHMS)
+    runners = {name: Agent(spec, _config(name, batch_size), dev) for name in names}
+    runners['literal_alg1'] = LiteralAlg1(spec, _config('dnce', batch_size), dev)
+    batches = {}
+    for name, runner in runners.items():
+        sampler = runner.sample_batch if isinstance(runner, Agent) else (
+            lambda replay, rng: replay.sample(batch_size, 0.99, rng))
+        batches[name] = [sampler(replay, rng) for _ in range(4)]
+
+    flops = {}
+    for name, runner in runners.items():
+        for batch in batches[name][:2]:  # warm up allocator and kernels
+            runner.update(batch)
+        with FlopCounterMode(display=False) as counter:
+            runner.update(batches[name][0])
+        flops[name] = counter.get_total_flops()
+
+    size = 2048
+    a, b = (torch.randn(size, size, device=dev) for _ in range(2))
+    gemm = (torch.randn(batch_size, 256, device=dev), torch.randn(256, 21 * 64, device=dev))
+    rates: dict[str, list[float]] = {name: [] for name in [*runners, 'matmul', 'gemm']}
+    for _ in range(rounds):
+        for name, runner in runners.items():
+            cycle = iter(range(10 ** 9))
+            rates[name].append(_rate(
+                lambda: runner.update(batches[name][next(cycle) % 4]), seconds, dev))
+        rates['matmul'].append(_rate(lambda: a @ b, seconds / 2, dev) * 2 * size ** 3 / 1e9)
+        rates['gemm'].append(_rate(lambda: gemm[0] @ gemm[1], seconds / 2, dev)
+                             * 2 * batch_size * 256 * 21 * 64 / 1e9)
+    median = {name: statistics.median(values) for name, values in rates.items()}
+    updates = {name: median[name] for name in runners}
+    gflops = {name: updates[name] * flops[name] / 1e9 for name in runners}
+    matmul = median['matmul']
+    ratios = {'dnce_vs_literal': updates['dnce'] / updates['literal_alg1']}
+    ratios['dnce_vs_matmul'] = gflops['dnce'] / matmul
+    for name in ('dnce_tc', 'dnce_tc1'):
+        if name in updates:
+            ratios[f'{name}_overhead'] = updates['dnce'] / updates[name] - 1.0
+    result = {
+        'ratios': {k: round(v, 3) for k, v in ratios.items()},
+        'targets': TARGETS,
+        'updates_per_s': {k: round(v, 2) for k, v in updates.items()},
+        'gflop_per_update': {k: round(v / 1e9, 3) for k, v in flops.items()},
+        'achieved_gflops': {k: round(v, 1) for k, v in gflops.items()},
+        'matmul_gflops': round(matmul, 1),
+        'gemm_256x256x1344_gflops': round(median['gemm'], 1),
+        'batch_size': batch_size, 'rounds': rounds, 'device': str(dev),
+        'threads': torch.get_num_threads(),
+    }
+    if show:
+        print(f'{"algorithm":<22}{"updates/s":>10}{"GFLOP/upd":>11}{"GFLOP/s":>9}'
+              f'{"% matmul":>10}{"x literal":>11}')
+        for name in runners:
+            print(f'{name:<22}{updates[name]:>10.1f}{flops[name] / 1e9:>11.3f}'
+                  f'{gflops[name]:>9.1f}{100 * gflops[name] / matmul:>9.0f}%'
+                  f'{updates[name] / updates["literal_alg1"]:>11.2f}')
+        print(f'dense {size}^3 matmul: {matmul:.1f} GFLOP/s; {batch_size}x256x1344 GEMM: '
+              f'{median["gemm"]:.1f} GFLOP/s; {torch.get_num_threads()} threads, {dev}')
+    return result
+
+
+def main() -> None:
+    print(json.dumps(run_update_bench()))
+
+
+if __name__ == '__main__':
+    main()
