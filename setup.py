@@ -26,6 +26,7 @@ setup(
         'console_scripts': [
             'sim_bridge = sim_bridge.node:main',
             'policy_node = dnce_ros.policy_node:main',
+            'learner_node = dnce_ros.learner_node:main',
             'dnce = dnce_ros.cli:main',
         ],
     },

@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from dnce_ros import cli_learner
+
 
 def _train(args) -> int:
     from training.config import TrainConfig
@@ -16,10 +18,19 @@ def _train(args) -> int:
                  'num_envs': args.num_envs, 'batch_size': args.batch_size}
     config_path = args.config or _default_config()
     try:
+        # --set KEY=VALUE: any other config key, VALUE read as YAML ([32, 32], 1.0, true).
+        for item in args.set or []:
+            key, sep, value = item.partition('=')
+            if not sep or not key:
+                raise ValueError(f'--set expects KEY=VALUE, got {item!r}')
+            overrides[key.strip()] = _yaml_value(value)
         config = TrainConfig.from_yaml(config_path, **overrides)
     except (ValueError, OSError) as exc:
         print(f'dnce train: {exc}', file=sys.stderr)
         return 2
+    if args.bag:
+        from dnce_ros.cli_learner import train_from_bags
+        return train_from_bags(args, config)
     try:
         summary = train(config, args.out, resume=args.resume, device=args.device,
                         progress=not args.quiet)
@@ -28,6 +39,14 @@ def _train(args) -> int:
         return 1
     print(json.dumps(summary))
     return 0
+
+
+def _yaml_value(text: str):
+    import yaml
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ValueError(f'--set value {text!r} is not YAML: {exc}') from None
 
 
 def _default_config() -> Path:
@@ -80,6 +99,23 @@ def _export(args) -> int:
 
 
 def _bench(args) -> int:
+    if args.what == 'ingest':
+        from dnce_ros.cli_learner import bench_ingest
+        return bench_ingest(args)
+    if args.what == 'env':
+        from sim_bridge.bench_env import run_env_bench
+        from sim_bridge.tasks import RenderingUnavailable
+        try:
+            run_env_bench(args.steps, args.tasks)  # prints the table and the JSON line
+        except (KeyError, RenderingUnavailable) as exc:
+            print(f'dnce bench env: {exc.args[0]}', file=sys.stderr)
+            return 2
+        return 0
+    if args.what == 'update':
+        from training.bench_update import run_update_bench
+        print(json.dumps(run_update_bench(seconds=args.seconds, rounds=args.bench_rounds,
+                                          device=args.device, threads=args.threads)))
+        return 0
     if args.what == 'latency':
         from dnce_ros.bench_latency import print_table, run_latency_bench
         figures = run_latency_bench(args.task, args.rounds)
@@ -106,7 +142,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--min-replay', type=int, default=None)
     p.add_argument('--num-envs', type=int, default=None)
     p.add_argument('--batch-size', type=int, default=None)
+    p.add_argument('--set', action='append', metavar='KEY=VALUE',
+                   help='override any config key, e.g. --set hidden=[32,32] '
+                   '--set consistency_weight=1.0 (repeatable)')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
+    cli_learner.add_train_args(p)
     p.set_defaults(func=_train)
 
     p = sub.add_parser('eval', help='evaluate a checkpoint with the policy mode (no ROS)')
@@ -130,10 +170,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_export)
 
     p = sub.add_parser('bench', help='side-by-side benchmarks')
-    p.add_argument('what', choices=['latency'])
-    p.add_argument('--task', default='fetch_reach')
-    p.add_argument('--rounds', type=int, default=2000)
+    p.add_argument('what', choices=['latency', 'update', 'env', 'ingest'],
+                   help='latency: observation->action round trip over DDS; update: critic+'
+                   'actor updates/s of every algorithm vs literal Alg. 1 and dense matmul '
+                   'GFLOP/s; env: env steps/s '
+                   'raw vs through the task registry, every task; ingest: transitions/s the '
+                   'learner ingests from 1, 2, 4 robots and its updates/s meanwhile')
+    p.add_argument('--task', default='fetch_reach', help='latency: the task')
+    p.add_argument('--rounds', type=int, default=2000, help='latency: round trips')
+    p.add_argument('--steps', type=int, default=600, help='env: steps per task and side')
+    p.add_argument('--threads', type=int, default=None, help='update: torch intra-op threads')
+    p.add_argument('--seconds', type=float, default=1.0, help='update: seconds per entry')
+    p.add_argument('--bench-rounds', type=int, default=3, help='update: interleaved rounds')
+    p.add_argument('--device', default=None, help="update: 'cpu' or 'cuda' (default: auto)")
+    p.add_argument('--tasks', nargs='+', default=None, metavar='TASK',
+                   help='env: only these tasks (default: all)')
+    cli_learner.add_bench_args(p)
     p.set_defaults(func=_bench)
+    cli_learner.add_subcommands(sub)
     return parser
 
 

@@ -49,8 +49,12 @@ class DemoClient(Node):
 
 
 def sample_goals(task: str, count: int, seed: int) -> np.ndarray:
+    """Draw goals uniformly from the goal space (discrete MDPs: among their states' points)."""
     spec = get_spec(task)
     rng = np.random.default_rng(seed)
+    if spec.goal_nodes:
+        return np.asarray(spec.goal_nodes, dtype=np.float64)[
+            rng.integers(len(spec.goal_nodes), size=count)]
     return rng.uniform(spec.goal_low, spec.goal_high, size=(count, 3))
 
 

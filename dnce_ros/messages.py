@@ -6,6 +6,8 @@ Wire formats (standard types only, so pip users need no message build):
   (from the task registry), ``position`` = the values, ``header.stamp`` = sim time. An action's
   stamp is the stamp of the observation it answers.
 - ``goal``: geometry_msgs/PoseStamped in frame ``world``; only the position is used.
+- ``camera/image_raw`` and ``goal_image`` (image tasks): sensor_msgs/Image, ``rgb8``, row-major
+  H x W x 3, frame ``camera``; the camera frame's stamp equals the observation's stamp.
 - ``episode_end``: diagnostic_msgs/DiagnosticArray, stamp = the final observation's stamp, one
   status named ``episode`` with keys episode, steps, success, reason, final_distance.
 """
@@ -18,24 +20,25 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import Image, JointState
 
 WORLD_FRAME = 'world'
+CAMERA_FRAME = 'camera'
+
+
+def _reliable(depth: int, latched: bool = False) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                                  else DurabilityPolicy.VOLATILE))
+
 
 # Lockstep control must not lose a message: reliable, a short queue.
-CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+CONTROL_QOS = _reliable(10)
 # Goals are latched: a node that starts late still receives the current goal.
-GOAL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
-STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
-EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
+GOAL_QOS = _reliable(1, latched=True)
+STATE_QOS = _reliable(10)
+EVENT_QOS = _reliable(100)
 
 
 def time_from_seconds(seconds: float) -> Time:
@@ -77,13 +80,47 @@ def goal_position_from_pose(msg: PoseStamped) -> np.ndarray:
     return xyz
 
 
-def pose_message(position, stamp: Time, frame: str = WORLD_FRAME) -> PoseStamped:
+def pose_message(position, stamp: Time, frame: str = WORLD_FRAME,
+                 orientation=None) -> PoseStamped:
+    """Return a PoseStamped; ``orientation`` is a quaternion (w, x, y, z), identity if None."""
     msg = PoseStamped()
     msg.header.stamp = stamp
     msg.header.frame_id = frame
     msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in position)
-    msg.pose.orientation.w = 1.0
+    q = msg.pose.orientation
+    if orientation is None:
+        q.w = 1.0
+    else:
+        q.w, q.x, q.y, q.z = (float(v) for v in orientation)
     return msg
+
+
+def image_message(image: np.ndarray, stamp: Time, frame: str = CAMERA_FRAME) -> Image:
+    """Return an rgb8 sensor_msgs/Image of an (H, W, 3) uint8 array."""
+    image = np.ascontiguousarray(image, dtype=np.uint8)
+    height, width, channels = image.shape
+    if channels != 3:
+        raise ValueError(f'an rgb8 image has 3 channels, got {channels}')
+    msg = Image(height=height, width=width, encoding='rgb8', is_bigendian=0, step=3 * width)
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame
+    msg.data = image.tobytes()
+    return msg
+
+
+def image_from_message(msg: Image, shape) -> np.ndarray:
+    """Return the (H, W, 3) uint8 array of an rgb8 image; ValueError names what is wrong."""
+    height, width, channels = shape
+    if msg.encoding != 'rgb8':
+        raise ValueError(f"image encoding is {msg.encoding!r}, expected 'rgb8'")
+    if (msg.height, msg.width) != (height, width):
+        raise ValueError(f'image is {msg.height}x{msg.width}, expected {height}x{width}')
+    row = width * channels
+    if msg.step < row or len(msg.data) != msg.step * height:
+        raise ValueError(f'image data has {len(msg.data)} bytes with step {msg.step}, expected '
+                         f'{height} rows of at least {row} bytes')
+    rows = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(height, msg.step)
+    return rows[:, :row].reshape(height, width, channels)
 
 
 def episode_end_message(stamp: Time, episode: int, steps: int, success: bool, reason: str,

@@ -3,7 +3,9 @@ Goal-conditioned policy inference, without ROS: what policy_node wraps.
 
 At batch size one a numpy forward pass of the actor MLP is several times faster than eager
 torch, so on the CPU the actor's weights are pulled out of the safetensors checkpoint and run
-in numpy; ``device='cuda'`` runs the torch actor instead.
+in numpy; ``device='cuda'`` runs the torch actor instead. Image tasks (a CNN actor) always
+run in torch; their observation is the camera frame and the goal render stacked on channels,
+(H, W, 6) uint8, exactly as the env's observation that the trainer and ``dnce eval`` use.
 """
 from __future__ import annotations
 
@@ -50,11 +52,13 @@ class NumpyActor:
 class TorchActor:
     """The same actor in torch, for GPUs."""
 
-    def __init__(self, tensors, obs_dim: int, action_dim: int, hidden, device: str):
+    def __init__(self, tensors, obs_dim: int, action_dim: int, hidden, device: str,
+                 image_shape=None):
         import torch
         from training.networks import TanhGaussianActor
         self.torch, self.device = torch, torch.device(device)
-        self.net = TanhGaussianActor(obs_dim, action_dim, tuple(hidden)).to(self.device)
+        self.net = TanhGaussianActor(obs_dim, action_dim, tuple(hidden),
+                                     tuple(image_shape) if image_shape else None).to(self.device)
         ckpt.load_into(tensors, {'actor': self.net})
         self.obs_dim, self.action_dim = obs_dim, action_dim
 
@@ -76,11 +80,17 @@ def load_actor(path: str | Path, spec: TaskSpec, device: str = 'cpu'):
     if device == 'auto':
         import torch
         device = 'cuda' if torch.cuda.is_available() else 'cpu'
-    if device == 'cpu':
+    if device == 'cpu' and not spec.is_image:
         actor = NumpyActor({k: v.numpy() for k, v in tensors.items() if k.startswith('actor.')})
     else:
         hidden = meta.get('config', {}).get('hidden', [256, 256])
-        actor = TorchActor(tensors, spec.obs_dim, spec.action_dim, hidden, device)
+        try:
+            actor = TorchActor(tensors, spec.obs_dim, spec.action_dim, hidden, device,
+                               spec.image_shape)
+        except (KeyError, RuntimeError) as exc:  # tensors missing or of other shapes
+            raise ckpt.CheckpointError(
+                f'checkpoint {path} does not fit the {spec.name} actor: '
+                f'{str(exc).splitlines()[0]}') from None
     if (actor.obs_dim, actor.action_dim) != (spec.obs_dim, spec.action_dim):
         raise ckpt.CheckpointError(
             f'checkpoint {path} has an actor for obs/action sizes {actor.obs_dim}/'
@@ -98,15 +108,69 @@ class GoalReachingPolicy:
         self.goal_position: np.ndarray | None = None
 
     def set_goal_position(self, position) -> None:
-        """Accept a goal, or raise ValueError (non-finite, outside the goal space)."""
+        """
+        Accept a goal, or raise ValueError (non-finite, outside the goal space).
+
+        For image tasks this only checks the goal: the goal the actor sees is its render,
+        which comes from the simulator (``set_goal_image``).
+        """
         problem = self.spec.goal_position_problem(position)
         if problem:
             raise ValueError(problem)
         self.goal_position = np.asarray(position, dtype=np.float64).copy()
-        self.goal = self.spec.goal_from_position(position)
+        if not self.spec.is_image:
+            self.goal = self.spec.goal_from_position(position)
 
-    def act(self, state: np.ndarray) -> np.ndarray:
+    def set_goal_image(self, image: np.ndarray) -> None:
+        """Accept the render of the goal (H, W, 3) uint8 of an image task."""
+        if not self.spec.is_image:
+            raise ValueError(f'{self.spec.name} is not an image task; send a goal position')
+        image = np.asarray(image, dtype=np.uint8)
+        if image.shape != tuple(self.spec.image_shape):
+            raise ValueError(f'goal image has shape {image.shape}, expected '
+                             f'{tuple(self.spec.image_shape)}')
+        self.goal = image.copy()
+
+    def observation(self, state: np.ndarray) -> np.ndarray:
+        """Return [state, goal]: the state vector, or for image tasks the (H, W, 6) frames."""
         if self.goal is None:
             raise RuntimeError('no goal yet')
-        obs = np.concatenate([state, self.goal])[None]
-        return self.actor(obs, self.deterministic, self.rng)[0]
+        if self.spec.is_image:
+            return np.concatenate([np.asarray(state, dtype=np.uint8), self.goal], axis=-1)
+        return np.concatenate([state, self.goal])
+
+    def act(self, state: np.ndarray) -> np.ndarray:
+        """Answer a state (the camera frame for image tasks) with an action for the goal."""
+        return self.actor(self.observation(state)[None], self.deterministic, self.rng)[0]
+
+
+class StampPairer:
+    """
+    Pair camera frames with observations by stamp, in whichever order the two arrive.
+
+    ``add_observation`` returns the frame of that stamp if it came first; ``add_image``
+    returns True when an observation of its stamp was waiting for it. Only the latest
+    ``keep`` stamps are held on each side.
+    """
+
+    def __init__(self, keep: int = 8):
+        self.keep = keep
+        self.images: dict[int, np.ndarray] = {}
+        self.waiting: set[int] = set()
+
+    def add_image(self, key: int, image: np.ndarray) -> bool:
+        self.images[key] = image
+        while len(self.images) > self.keep:
+            del self.images[next(iter(self.images))]
+        if key in self.waiting:
+            self.waiting.discard(key)
+            return True
+        return False
+
+    def add_observation(self, key: int) -> np.ndarray | None:
+        image = self.images.get(key)
+        if image is None:
+            self.waiting.add(key)
+            if len(self.waiting) > self.keep:
+                self.waiting.discard(min(self.waiting))
+        return image

@@ -3,6 +3,16 @@ policy_node: answers every observation with the DNCE actor's action for the curr
 
 Subscribes ``goal`` (geometry_msgs/PoseStamped) and ``observation`` (sensor_msgs/JointState);
 publishes ``action`` (sensor_msgs/JointState) stamped with the answered observation's stamp.
+Image tasks also subscribe ``camera/image_raw`` and ``goal_image`` (sensor_msgs/Image, rgb8):
+the actor sees the camera frame whose stamp equals the observation's, stacked with the goal
+render; an observation is answered once both have arrived, in either order.
+
+Actor updates: ``policy_update`` (std_msgs/String, latched) carries the path of a new
+checkpoint; it is loaded in a background thread and swapped in between two observations, and
+a file that cannot be loaded is refused with a warning (the current actor stays). A re-sent
+observation (same stamp) gets the answer already given. With ``training`` the actor samples
+(exploration) and answers are held while the learner publishes false on ``collect``
+(std_msgs/Bool, latched: its update-to-data rate limit).
 """
 from __future__ import annotations
 
@@ -13,11 +23,13 @@ from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Bool, String
 
-from dnce_ros import messages
+from dnce_ros import learner_qos, messages
 from dnce_ros.problem_log import ProblemLog
-from dnce_ros.policy import GoalReachingPolicy, default_checkpoint, load_actor
+from dnce_ros.policy import GoalReachingPolicy, StampPairer, default_checkpoint, load_actor
+from dnce_ros.policy_updates import ActionOutlet, ActorUpdates
 from sim_bridge.tasks import get_spec
 from training.checkpoint import CheckpointError
 
@@ -46,6 +58,14 @@ class PolicyNode(Node):
             'deterministic', True,
             ParameterDescriptor(description='Act with the policy mode (true) or sample from '
                                 'the stochastic actor (false, for exploration).')).value
+        self.training = self.declare_parameter(
+            'training', False,
+            ParameterDescriptor(description='Training with a learner: sample from the '
+                                'stochastic actor (overrides deterministic) and pause while '
+                                'the learner publishes false on collect.', read_only=True)).value
+        seed = self.declare_parameter(
+            'seed', 0, ParameterDescriptor(description='Seed of the exploration noise.',
+                                           read_only=True)).value
         try:
             spec = get_spec(task)
         except KeyError as exc:
@@ -56,9 +76,23 @@ class PolicyNode(Node):
         except CheckpointError as exc:
             raise StartupError(str(exc)) from None
         self.spec = spec
-        self.policy = GoalReachingPolicy(spec, actor, deterministic)
-        self.action_pub = self.create_publisher(JointState, 'action', messages.CONTROL_QOS)
+        self.policy = GoalReachingPolicy(spec, actor, deterministic and not self.training, seed)
+        self.action_pub = ActionOutlet(
+            self.create_publisher(JointState, 'action', messages.CONTROL_QOS), self.training)
+        self.updates = ActorUpdates(lambda p: load_actor(p, spec, device),
+                                    self.get_logger().info, self.get_logger().warning)
+        self.create_subscription(String, 'policy_update', lambda m: self.updates.request(m.data),
+                                 learner_qos.UPDATE_QOS)
+        if self.training:
+            self.create_subscription(Bool, 'collect', lambda m: self.action_pub.set_open(m.data),
+                                     learner_qos.UPDATE_QOS)
         self.create_subscription(PoseStamped, 'goal', self.on_goal, messages.GOAL_QOS)
+        self.pairer = None
+        if spec.is_image:
+            self.pairer = StampPairer()
+            self.create_subscription(Image, 'goal_image', self.on_goal_image, messages.GOAL_QOS)
+            self.create_subscription(Image, 'camera/image_raw', self.on_image,
+                                     messages.STATE_QOS)
         self.create_subscription(JointState, 'observation', self.on_observation,
                                  messages.CONTROL_QOS)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -69,7 +103,7 @@ class PolicyNode(Node):
     def _on_set_parameters(self, params):
         for p in params:
             if p.name == 'deterministic':
-                self.policy.deterministic = bool(p.value)
+                self.policy.deterministic = bool(p.value) and not self.training
         return SetParametersResult(successful=True)
 
     def on_goal(self, msg: PoseStamped) -> None:
@@ -81,7 +115,26 @@ class PolicyNode(Node):
             return
         self.get_logger().info(f'new goal {position.round(3).tolist()}')
 
+    def on_goal_image(self, msg: Image) -> None:
+        try:
+            self.policy.set_goal_image(messages.image_from_message(msg, self.spec.image_shape))
+        except ValueError as exc:
+            self.get_logger().warning(f'goal image rejected, keeping the previous one: {exc}')
+
+    def on_image(self, msg: Image) -> None:
+        try:
+            image = messages.image_from_message(msg, self.spec.image_shape)
+        except ValueError as exc:
+            self.report_bad_observation(f'camera image rejected: {exc}')
+            return
+        if self.pairer.add_image(messages.stamp_key(msg.header.stamp), image):
+            self.answer(image, msg.header.stamp)  # its observation came first
+
     def on_observation(self, msg: JointState) -> None:
+        self.updates.swap(self.policy)  # between two steps, never during one
+        if self.pairer is not None:
+            self.on_image_observation(msg)
+            return
         try:
             state = messages.vector_from_message(msg, self.spec.state_dim, 'observation')
         except ValueError as exc:
@@ -94,6 +147,25 @@ class PolicyNode(Node):
         action = self.policy.act(state)
         self.action_pub.publish(
             messages.vector_message(action, self.spec.action_labels, msg.header.stamp))
+
+    def on_image_observation(self, msg: JointState) -> None:
+        # The vector is checked, but the actor acts on the camera frame of the same stamp.
+        try:
+            messages.vector_from_message(msg, len(self.spec.state_labels), 'observation')
+        except ValueError as exc:
+            self.report_bad_observation(f'observation rejected: {exc}')
+            return
+        image = self.pairer.add_observation(messages.stamp_key(msg.header.stamp))
+        if image is not None:
+            self.answer(image, msg.header.stamp)
+
+    def answer(self, image, stamp) -> None:
+        if self.policy.goal is None:
+            self.get_logger().info('observation received but no goal image yet',
+                                   throttle_duration_sec=5.0)
+            return
+        action = self.policy.act(image)
+        self.action_pub.publish(messages.vector_message(action, self.spec.action_labels, stamp))
 
 
 def main(args=None):

@@ -111,6 +111,9 @@ class FetchPushTask(FetchTask):
     def goal_point_position(self):
         return self._env._utils.get_site_xpos(self._env.model, self._env.data, 'object0').copy()
 
+    def object_pose(self):
+        return self.goal_point_position(), self._env.data.body('object0').xquat.copy()
+
     def place_goal_point(self, position):
         position = np.asarray(position, dtype=np.float64)
         self.move_gripper(position + self.GRIPPER_OFFSET)

@@ -23,7 +23,8 @@ import numpy as np
 
 from sim_bridge.fetch import FetchPushTask, FetchReachTask
 from sim_bridge.sawyer import SawyerPushTask
-from sim_bridge.tasks import GoalTask, TaskSpec, get_spec
+# RenderingUnavailable lives in the MuJoCo-free registry so that nodes can catch it.
+from sim_bridge.tasks import GoalTask, RenderingUnavailable, TaskSpec, get_spec
 
 _RENDERERS: weakref.WeakSet = weakref.WeakSet()
 
@@ -41,10 +42,6 @@ def _track(renderer: 'FrameRenderer') -> None:
         atexit.unregister(_close_renderers)
         atexit.register(_close_renderers)
     _RENDERERS.add(renderer)
-
-
-class RenderingUnavailable(RuntimeError):
-    """Offscreen OpenGL could not be started for an image task."""
 
 
 def _gl_advice() -> str:
@@ -179,6 +176,9 @@ class ImageTask(GoalTask):
 
     def joint_states(self):
         return self.task.joint_states()
+
+    def object_pose(self):
+        return self.task.object_pose()
 
     def place_goal_point(self, position):
         self.task.place_goal_point(position)

@@ -5,7 +5,15 @@ Lockstep mode (default): one env step per action, and only for the action whose 
 the latest observation's stamp, so every (s, a, s') pairs exactly and nothing depends on wall
 time; sim time goes out on ``clock``. An unanswered observation is re-sent every
 ``resend_period`` seconds (same stamp), so a policy that subscribes late cannot stall it.
+When a step ends the episode, its terminal state s_T goes out on ``observation`` with the
+stamp of the ``episode_end`` (not waited on; an answer to it is ignored), and the next episode
+starts one control step later, so stamps never repeat.
 Real-time mode: the env steps at ``rate`` Hz and holds the last action.
+
+Every task publishes ``joint_states`` and ``ee_pose``; object tasks also ``object_pose``; image
+tasks also ``camera/image_raw`` (published just before the observation, with its stamp) and
+``goal_image`` (latched, the render of the current goal). ``observation`` is always the state
+vector, also for image tasks.
 """
 from __future__ import annotations
 
@@ -19,13 +27,13 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import Image, JointState
 from std_srvs.srv import Trigger
 
 from dnce_ros import messages
 from dnce_ros.problem_log import ProblemLog
 from sim_bridge.session import SimSession
-from sim_bridge.tasks import get_spec
+from sim_bridge.tasks import get_spec, RenderingUnavailable
 
 
 def _describe(text: str, read_only: bool = True) -> ParameterDescriptor:
@@ -64,6 +72,13 @@ class SimBridgeNode(Node):
         self.ee_pub = self.create_publisher(PoseStamped, 'ee_pose', messages.STATE_QOS)
         self.clock_pub = self.create_publisher(Clock, 'clock', messages.STATE_QOS)
         self.goal_pub = self.create_publisher(PoseStamped, 'goal', messages.GOAL_QOS)
+        self.object_pub = self.image_pub = self.goal_image_pub = None
+        if self.session.env.object_pose() is not None:
+            self.object_pub = self.create_publisher(PoseStamped, 'object_pose',
+                                                    messages.STATE_QOS)
+        if self.spec.is_image:
+            self.image_pub = self.create_publisher(Image, 'camera/image_raw', messages.STATE_QOS)
+            self.goal_image_pub = self.create_publisher(Image, 'goal_image', messages.GOAL_QOS)
         self.end_pub = self.create_publisher(DiagnosticArray, 'episode_end', messages.EVENT_QOS)
         self.create_subscription(PoseStamped, 'goal', self.on_goal, messages.GOAL_QOS)
         self.create_subscription(JointState, 'action', self.on_action, messages.CONTROL_QOS)
@@ -90,6 +105,13 @@ class SimBridgeNode(Node):
         joints.header.stamp = stamp
         self.joint_pub.publish(joints)
         self.ee_pub.publish(messages.pose_message(self.session.env.ee_position(), stamp))
+        if self.object_pub is not None:
+            position, orientation = self.session.env.object_pose()
+            self.object_pub.publish(messages.pose_message(position, stamp,
+                                                          orientation=orientation))
+        if self.image_pub is not None:
+            # Before the observation: a policy pairs the two by stamp.
+            self.image_pub.publish(messages.image_message(self.session.image(), stamp))
         if self.session.running:
             self.obs_pub.publish(messages.vector_message(self.session.state(),
                                                          self.spec.state_labels, stamp))
@@ -98,17 +120,32 @@ class SimBridgeNode(Node):
         else:
             self.pending_stamp = None
 
+    def publish_terminal_observation(self, end) -> None:
+        """Send s_T with the end's stamp; nothing waits for an answer to it (not pending)."""
+        if end.final_state is not None:
+            stamp = messages.time_from_seconds(end.time)
+            if self.image_pub is not None and end.final_image is not None:
+                self.image_pub.publish(messages.image_message(end.final_image, stamp))
+            self.obs_pub.publish(messages.vector_message(
+                end.final_state, self.spec.state_labels, stamp))
+
     def publish_episode_end(self, end) -> None:
-        stamp = messages.time_from_seconds(self.session.sim_time)
+        stamp = messages.time_from_seconds(end.time)
         self.end_pub.publish(messages.episode_end_message(
             stamp, end.episode, end.steps, end.success, end.reason, end.final_distance,
             self.get_namespace()))
         self.get_logger().info(f'episode {end.episode} ended: {end.reason} after {end.steps} '
                                f'steps, distance {end.final_distance:.3f} m')
 
+    def publish_goal_image(self) -> None:
+        if self.goal_image_pub is not None:
+            stamp = messages.time_from_seconds(self.session.sim_time)
+            self.goal_image_pub.publish(messages.image_message(self.session.goal_image(), stamp))
+
     def after_reset(self) -> None:
         if self.session.sample_goals:
             stamp = messages.time_from_seconds(self.session.sim_time)
+            self.publish_goal_image()
             self.goal_pub.publish(messages.pose_message(self.session.goal_position, stamp))
         self.publish_state()
 
@@ -123,6 +160,7 @@ class SimBridgeNode(Node):
         except ValueError as exc:
             self.get_logger().warning(f'goal rejected, keeping the previous one: {exc}')
             return
+        self.publish_goal_image()
         if not was_running:
             self.publish_state()
 
@@ -144,6 +182,7 @@ class SimBridgeNode(Node):
     def advance(self, action: np.ndarray) -> None:
         end = self.session.step(action)
         if end is not None:
+            self.publish_terminal_observation(end)
             self.publish_episode_end(end)
             if self.session.auto_reset:
                 self.after_reset()
@@ -160,6 +199,8 @@ class SimBridgeNode(Node):
         now = self.get_clock().now().nanoseconds * 1e-9
         if self.pending_stamp is not None and now - self.last_sent >= self.resend_period:
             stamp = messages.time_from_seconds(self.session.sim_time)
+            if self.image_pub is not None:
+                self.image_pub.publish(messages.image_message(self.session.image(), stamp))
             self.obs_pub.publish(messages.vector_message(self.session.state(),
                                                          self.spec.state_labels, stamp))
             self.last_sent = now
@@ -180,7 +221,7 @@ def main(args=None):
     rclpy.init(args=args)
     try:
         node = SimBridgeNode()
-    except (KeyError, ValueError) as exc:
+    except (KeyError, ValueError, RenderingUnavailable) as exc:
         print(f'sim_bridge: {exc.args[0] if exc.args else exc}', file=sys.stderr)
         rclpy.try_shutdown()
         sys.exit(2)

@@ -83,6 +83,10 @@ class SawyerTask(GoalTask):
     def ee_position(self):
         return self._env.tcp_center.copy()
 
+    def object_pose(self):
+        # The body's own quaternion (w x y z); push-v3's _get_quat_objects is x y z w.
+        return self.goal_point_position(), self._env.data.body('obj').xquat.copy()
+
     def joint_states(self):
         data = self._env.data
         return list(self.ROBOT_JOINTS), data.qpos[self._qpos_adr].copy(), \

@@ -128,6 +128,13 @@ class TaskSpec:
                 goal[start:start + n] += self._offset(np.float64)[start:start + n]
         return goal
 
+    def state_from_obs(self, obs: np.ndarray) -> np.ndarray:
+        """Return the state half of an observation, flat (the image, for image tasks)."""
+        obs = np.asarray(obs)
+        if self.is_image:
+            return obs[..., :self.image_shape[-1]].reshape(*obs.shape[:-3], -1)
+        return obs[..., :self.state_dim]
+
     def goal_from_state(self, state: np.ndarray) -> np.ndarray:
         """Relabel future states (..., state_dim) into goals of the same shape."""
         state = np.asarray(state)
@@ -159,12 +166,32 @@ class TaskSpec:
                                                    self.goal_high))[:self.position_dims]
                    if not lo <= v <= hi]
         if outside:
-            return 'goal outside the goal space: ' + ', '.join(outside)
+            return ('goal outside the goal space: ' + ', '.join(outside)
+                    + f'; {self.name} goal space: {self.goal_space_text()}')
         if self.goal_nodes:
             node = np.asarray(self.goal_nodes[self.nearest_node(xyz)])[:self.position_dims]
             if np.linalg.norm(node - xyz[:self.position_dims]) >= self.success_threshold:
-                return f'goal {xyz} is not at a state of the MDP; states: {self.goal_nodes}'
+                return (f'goal {xyz} is not at a state of the MDP (within '
+                        f'{self.success_threshold:g}); {self.name} goal space: '
+                        f'{self.goal_space_text()}')
         return None
+
+    def goal_space_text(self) -> str:
+        """Describe the commandable goals: the box, and the states' points for discrete MDPs."""
+        n = self.position_dims
+        text = ', '.join(f'{axis} in [{lo:.3f}, {hi:.3f}]' for axis, lo, hi in
+                         list(zip('xyz', self.goal_low, self.goal_high))[:n])
+        if n < 3:
+            text += ' (z ignored)'
+        if self.goal_nodes:
+            text += '; states at ' + ', '.join(
+                f'{label} ({", ".join(f"{v:g}" for v in node[:n])})'
+                for label, node in zip(self.state_labels, self.goal_nodes))
+        return text
+
+
+class RenderingUnavailable(RuntimeError):
+    """Offscreen OpenGL could not be started for an image task (the message says what to set)."""
 
 
 class GoalTask(gym.Env, abc.ABC):
@@ -217,6 +244,10 @@ class GoalTask(gym.Env, abc.ABC):
     def joint_states(self) -> tuple[list[str], np.ndarray, np.ndarray]:
         """(names, positions, velocities) of the robot's joints."""
         ...
+
+    def object_pose(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Return (position, quaternion w x y z) of the manipulated object; None without one."""
+        return None
 
     def place_goal_point(self, position) -> None:
         """Teleport the goal point (and the robot beside it) to a position; for goal renders."""

@@ -108,8 +108,8 @@ class ToyMDP(GoalTask):
         return self.goal_point_position()
 
     def joint_states(self):
-        # A discrete MDP has no joints.
-        return [], np.zeros(0), np.zeros(0)
+        # A discrete MDP has no joints: one pseudo joint 'state' holds the 0-based state index.
+        return ['state'], np.array([float(self.state)]), np.zeros(1)
 
     def place_goal_point(self, position):
         self.state = self.spec_.nearest_node(position)

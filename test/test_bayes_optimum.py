@@ -1,4 +1,5 @@
-"""The losses have the optima the paper says, on Markov chains whose laws we know exactly.
+"""
+The losses have the optima the paper says, on Markov chains whose laws we know exactly.
 
 The chain has no actions (a constant zero action), so p(s_{t+d} = g | s_t) = P^d[s, g]. Its
 episodes start from the stationary law pi, so every s_t ~ pi, every relabelled goal ~ pi
@@ -73,6 +74,15 @@ def simulate(chain, episodes, steps, rng):
     return replay
 
 
+@pytest.fixture(scope='module', autouse=True)
+def one_thread():
+    # Tiny ops: threads only add synchronisation, which is ruinous on a busy 2-core machine.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope='module')
 def replay():
     return simulate(CHAIN, 3000, STEPS, np.random.default_rng(0))
@@ -123,7 +133,8 @@ def test_dnce_critic_recovers_every_bin_and_the_catch_all(replay):
 
 
 def test_distance_classifier_recovers_eq6_of_the_exact_dnce_solution(replay):
-    """Sec. 4.3 / D.7: softmax-CE learns P(H | s, g) = Eq. 6 of DNCE's exact bins.
+    """
+    Sec. 4.3 / D.7: softmax-CE learns P(H | s, g) = Eq. 6 of DNCE's exact bins.
 
     In finite episodes the prior of Eq. 6 is the replay's law of H (its bins), not Geom.
     """
@@ -161,8 +172,11 @@ def test_eq6_of_exact_dnce_equals_the_exact_distance_classifier():
 
 
 def test_consistency_identities_hold_for_the_exact_solution():
-    """Eq. 13 (k = 1), Eq. 17 (k > 1) and the catch-all identity of App. C.1, in expectation
-    over the k-step law of a stochastic chain: w_b(s, g) = E_x[target from w(x, g)]."""
+    """
+    Eq. 13 (k = 1), Eq. 17 (k > 1) and the catch-all identity of App. C.1 hold exactly.
+
+    In expectation over the k-step law of a stochastic chain: w_b(s, g) = E_x[target(x, g)].
+    """
     law = geometric_law(GAMMA)
     w = exact_ratios(CHAIN, law, BINS)
     p = powers(CHAIN, BINS + 1)
@@ -183,8 +197,12 @@ def test_consistency_identities_hold_for_the_exact_solution():
 
 
 def test_consistency_gradient_vanishes_at_the_exact_optimum():
-    """On a deterministic chain every sampled (s_t, s_{t+k}, g = s_{t+H}) sits at a zero of
-    the loss gradient when the critic is exact; a perturbed critic is pushed back."""
+    """
+    The consistency gradient is zero at the exact critic and pushes a perturbed one back.
+
+    On a deterministic chain every sampled (s_t, s_{t+k}, g = s_{t+H}) sits at a zero of the
+    loss gradient when the critic is exact, real bins and catch-all alike.
+    """
     n, bins, gamma = 5, 4, 0.8
     ring = np.roll(np.eye(n), 1, axis=1)  # s -> s+1 mod n
     with np.errstate(divide='ignore'):

@@ -62,16 +62,20 @@ def test_grouped_critic_forward_equals_dense_forward_and_gradients():
     state, action, goal = torch.randn(12, 5), torch.randn(12, 2), torch.randn(12, 5)
     state, action, goal = state.double(), action.double(), goal.double()
     bins = torch.tensor([0, 5, 5, 2, 2, 2, 5, 1, 0, 5, 3, 5])  # bin 4 empty on purpose
-    grouped, g_repr = critic.own_bin_forward(state, action, goal, bins)
-    losses.dnce_critic_loss(grouped).backward()
-    grads = [p.grad.clone() for p in critic.parameters()]
+    results = []
+    for grouped in (True, False, None):  # None: grouped on the CPU, dense on a GPU
+        critic.zero_grad()
+        own, g_repr = critic.own_bin_forward(state, action, goal, bins, grouped=grouped)
+        losses.dnce_critic_loss(own).backward()
+        results.append((own, g_repr, [p.grad.clone() for p in critic.parameters()]))
     critic.zero_grad()
     dense = critic.own_bin_logits(*critic.encode(state, action, goal), bins)
     losses.dnce_critic_loss(dense).backward()
-    torch.testing.assert_close(grouped, dense)
-    torch.testing.assert_close(g_repr, critic.encode_g(goal))
-    for grad, p in zip(grads, critic.parameters()):
-        torch.testing.assert_close(grad, p.grad)
+    for own, g_repr, grads in results:
+        torch.testing.assert_close(own, dense)
+        torch.testing.assert_close(g_repr, critic.encode_g(goal))
+        for grad, p in zip(grads, critic.parameters()):
+            torch.testing.assert_close(grad, p.grad)
 
 
 @pytest.mark.parametrize('bins,gamma', [(1, 0.99), (2, 0.5), (21, 0.99), (101, 0.9)])

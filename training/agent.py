@@ -1,4 +1,5 @@
-"""Goal-conditioned actor-critic agents: Distributional NCE and the paper's baselines.
+"""
+Goal-conditioned actor-critic agents: Distributional NCE and the paper's baselines.
 
 Read top to bottom: ``update`` relabels a batch, takes one gradient step on the critic with
 the loss of ``config.algo`` (one ``_critic_*`` method per algorithm family), then one SAC
@@ -91,9 +92,9 @@ class Agent:
         return {} if self.alpha_optimizer is None else {'log_alpha': self.alpha_optimizer}
 
     def sample_batch(self, replay: EpisodeReplay, rng: np.random.Generator) -> dict:
-        """A training batch with whatever later steps this algorithm needs."""
+        """Sample a training batch with whatever later steps this algorithm needs."""
         cfg = self.config
-        if not self.algo.needs_next_steps:
+        if not self.algo.batch_keys:
             return replay.sample(cfg.batch_size, cfg.gamma, rng)
         max_step = cfg.bins - 1 if self.algo.consistency == 'multi_step' else 1
         return sample_with_steps(replay, cfg.batch_size, cfg.gamma, rng, max_step)
@@ -118,6 +119,18 @@ class Agent:
             batch['next_goal'] = self.spec.goal_from_state(batch['next_state'])
         return batch
 
+    def policy_obs(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """
+        Build the actor's input for (state, goal).
+
+        [state, goal] for vector tasks; for images the two images stacked along channels,
+        (B, H, W, 2C): exactly the observation layout the image tasks emit.
+        """
+        if self.image_shape is not None:
+            state = state.reshape(-1, *self.image_shape)
+            goal = goal.reshape(-1, *self.image_shape)
+        return torch.cat([state, goal], dim=-1)
+
     @property
     def alpha(self) -> float | torch.Tensor:
         if self.log_alpha is None:
@@ -126,22 +139,21 @@ class Agent:
 
     # -- one update ------------------------------------------------------------------------
     def update(self, batch: dict[str, np.ndarray]) -> dict[str, float]:
-        """One critic step then one actor step; metrics as floats (may be NaN, never raises).
+        """
+        One critic step then one actor step; returns the metrics as floats.
+
+        A non-finite loss gives non-finite metrics, not an exception (the trainer decides).
 
         ``critic_accuracy`` is the critic's accuracy at its own training task: the positive
         ranked first among the batch's goals (NCE family, C-learning), the true bin
         (distance classifier) or the rounded distance (MC regression).
         """
-        needed = {'next_state'} if self.algo.temporal_difference else set()
-        needed |= {'mid_state', 'mid_action', 'mid_offset', 'mid_valid'} if (
-            self.algo.consistency) else set()
-        if not needed <= set(batch):
+        missing = self.algo.batch_keys - set(batch)
+        if missing:
             raise KeyError(f'algo {self.algo.name!r} needs batches from Agent.sample_batch '
-                           f'(missing {sorted(needed - set(batch))})')
+                           f'(missing {sorted(missing)})')
         b = self.to_tensors(self.relabel(batch))
-        critic_step = getattr(self, '_critic_' + {
-            'dnce_tc': 'dnce', 'dnce_tc1': 'dnce'}.get(self.algo.name, self.algo.name))
-        critic_loss, metrics = critic_step(b)
+        critic_loss, metrics = getattr(self, '_critic_' + self.algo.family)(b)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
@@ -191,8 +203,7 @@ class Agent:
         other = rows.roll(-1)  # row i's random goal is row i+1's next state
         random_goal = b['next_goal'][other]
         with torch.no_grad():
-            next_obs = torch.cat([b['next_state'], random_goal], dim=-1)
-            next_action = self.actor.sample(next_obs)[0]
+            next_action = self.actor.sample(self.policy_obs(b['next_state'], random_goal))[0]
             next_logits = self.target_critic.diagonal(b['next_state'], next_action, random_goal)
             # w = C'/(1-C') of the smaller twin, = exp(min logit); clipped to [0, 20].
             weight = next_logits.min(-1).values.exp().clamp(max=C_LEARNING_MAX_WEIGHT)
@@ -220,12 +231,12 @@ class Agent:
         return (logits.detach().argmax(1) == rows).float().mean().item()
 
     def _actor_score(self, state, action, goal) -> torch.Tensor:
-        """What the actor maximises, per row: log Q, or minus a distance."""
-        name, critic = self.algo.name, self.critic
+        """Score that the actor maximises, per row: log Q, or minus a distance."""
+        name, critic = self.algo.family, self.critic
         if name == 'c_learning':
             return critic.diagonal(state, action, goal).min(-1).values  # twin-Q min
         diagonal = critic.diagonal_logits(*critic.encode(state, action, goal))
-        if name in ('dnce', 'dnce_tc', 'dnce_tc1', 'cnce'):
+        if name in ('dnce', 'cnce'):
             return quantities.log_q(diagonal, self.config.gamma)  # Eq. 12 (h = 1: the logit)
         if name == 'ensemble':
             return diagonal.mean(-1)  # every head estimates the same log Q (+ a constant)
@@ -241,7 +252,7 @@ class Agent:
         # Random numbers from the CPU generator: CUDA and CPU runs draw the same ones.
         swap = (torch.rand(goal.shape[0]) < cfg.actor_random_goal_ratio).to(self.device)
         goal = torch.where(swap[:, None], goal.roll(1, dims=0), goal)
-        action, log_prob = self.actor.sample(torch.cat([b['state'], goal], dim=-1))
+        action, log_prob = self.actor.sample(self.policy_obs(b['state'], goal))
         with frozen(self.critic):
             score = self._actor_score(b['state'], action, goal)
         alpha = self.alpha

@@ -1,4 +1,5 @@
-"""The registry of algorithms: every name ``TrainConfig.algo`` accepts, and what each needs.
+"""
+The registry of algorithms: every name ``TrainConfig.algo`` accepts, and what each needs.
 
 ``TrainConfig.validate`` calls ``validate_config`` so a bad combination is refused when the
 configuration is read, with a message that lists the valid values, instead of deep inside
@@ -21,20 +22,30 @@ class Algorithm:
     consistency: str = ''
     # TD learning from s_{t+1}: twin critics and an EMA target critic (rate ``tau``).
     temporal_difference: bool = False
+    # The algorithm whose critic loss and actor score this one reuses (dnce_tc: dnce's, plus
+    # the regulariser); '' for itself.
+    base: str = ''
 
     @property
-    def needs_next_steps(self) -> bool:
-        """Whether batches must carry s_{t+1} or (s_{t+k}, a_{t+k}) (``Agent.sample_batch``)."""
-        return bool(self.consistency) or self.temporal_difference
+    def family(self) -> str:
+        return self.base or self.name
+
+    @property
+    def batch_keys(self) -> frozenset[str]:
+        """Keys a batch needs beyond ``EpisodeReplay.sample``'s (``Agent.sample_batch``)."""
+        keys = {'next_state'} if self.temporal_difference else set()
+        if self.consistency:
+            keys |= {'mid_state', 'mid_action', 'mid_offset', 'mid_valid'}
+        return frozenset(keys)
 
 
 ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
     Algorithm('dnce', 'Distributional NCE: binary NCE per bin with a catch-all (Alg. 1, Eq. 3, '
               '10)', distributional=True),
     Algorithm('dnce_tc', 'Distributional NCE + multi-step temporal consistency (Eq. 18, '
-              'App. C.1)', distributional=True, consistency='multi_step'),
+              'App. C.1)', distributional=True, consistency='multi_step', base='dnce'),
     Algorithm('dnce_tc1', 'Distributional NCE + 1-step temporal consistency (Eq. 14)',
-              distributional=True, consistency='one_step'),
+              distributional=True, consistency='one_step', base='dnce'),
     Algorithm('cnce', 'Contrastive NCE (Eysenbach et al. 2022): one bin, sigmoid BCE over the '
               'B x B logits'),
     Algorithm('c_learning', 'C-learning (Eysenbach et al. 2020): TD classifier, twin Q, EMA '

@@ -1,4 +1,5 @@
-"""``dnce bench update``: updates/s of every algorithm beside a literal Alg. 1, in one run.
+"""
+``dnce bench update``: updates/s of every algorithm beside a literal Alg. 1, in one run.
 
 Each entry is one critic + actor update at Table 1 sizes (batch 256, h = 21, (256, 256) MLPs,
 repr_dim 64) on fetch_reach dimensions (state/goal 10, action 4), from batches sampled
@@ -8,10 +9,12 @@ the median over rounds. FLOPs per update are counted by ``torch.utils.flop_count
 matrix products actually executed, forward and backward) and turned into achieved GFLOP/s,
 compared with a dense 2048^3 matmul timed in the same rounds.
 
-Run: ``python -m training.bench_update`` (prints a table, then one JSON line, ratios first).
+Run: ``python -m training.bench_update [--threads 1]`` (prints a table, then one JSON line,
+ratios first); ``run_update_bench()`` returns the same figures as a dict.
 """
 from __future__ import annotations
 
+import itertools
 import json
 import statistics
 import time
@@ -28,13 +31,19 @@ from training.config import TrainConfig
 from training.networks import DistributionalCritic, TanhGaussianActor
 from training.replay import EpisodeReplay
 
-TARGETS = {'dnce_vs_literal': 2.5, 'dnce_vs_matmul': 0.5, 'consistency_overhead': 0.4}
+# Ratio: (bound, direction). The DNCE update against the literal Alg. 1 and against the
+# dense-matmul rate, and the cost that temporal consistency adds to it.
+TARGETS = {'dnce_vs_literal': (2.5, '>='), 'dnce_vs_matmul': (0.5, '>='),
+           'dnce_tc_overhead': (0.4, '<='), 'dnce_tc1_overhead': (0.4, '<=')}
 
 
 class LiteralAlg1:
-    """Alg. 1 transcribed literally: (B, B, h) logits and a full BCE in the critic, and the
-    (B, B, h) classifier formed again in the actor, Q = sum(gamma^k exp(logits)), loss
-    -Q.mean(). Same networks, optimizers and goal swapping as ``Agent``; a speed reference.
+    """
+    Alg. 1 transcribed literally, as a speed reference.
+
+    The critic forms the (B, B, h) logits and a full BCE against one-hot labels on the
+    diagonal; the actor forms the (B, B, h) classifier again, Q = sum(gamma^k exp(logits)),
+    loss -Q.mean(). Same networks, optimizers and goal swapping as ``Agent``.
     """
 
     def __init__(self, spec, config: TrainConfig, device: torch.device):
@@ -100,7 +109,7 @@ def _sync(device):
 
 
 def _rate(step, seconds: float, device) -> float:
-    """Calls of ``step`` per second over at least ``seconds`` (and at least 2 calls)."""
+    """Measure calls of ``step`` per second over at least ``seconds`` (and at least 2 calls)."""
     calls, start = 0, time.perf_counter()
     while True:
         step()
@@ -113,27 +122,38 @@ def _rate(step, seconds: float, device) -> float:
 
 def run_update_bench(batch_size: int = 256, seconds: float = 1.0, rounds: int = 3,
                      algos: tuple[str, ...] | None = None, device: str | None = None,
-                     threads: int | None = None, show: bool = True) -> dict:
-    """Measure and print; returns the figures, ratios first (see module docstring).
+                     threads: int | None = None, matmul_size: int = 2048,
+                     show: bool = True) -> dict:
+    """
+    Measure and print; returns the figures, ratios first (see module docstring).
 
     ``threads`` sets torch's intra-op threads for the run (default: leave as is); on a
     machine that is busy with other work, 1 thread gives far steadier figures.
     """
+    saved_threads = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
-    dev = pick_device(device)
+    try:
+        return _bench(batch_size, seconds, rounds, algos, pick_device(device), matmul_size,
+                      show)
+    finally:
+        torch.set_num_threads(saved_threads)
+
+
+def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show) -> dict:
     spec = get_spec('fetch_reach')
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
     replay = _synthetic_replay(spec, rng)
-    names = list(algos or algorithms.ALGORITHMS)
+    names = list(dict.fromkeys(['dnce', *(algos or algorithms.ALGORITHMS)]))
     runners = {name: Agent(spec, _config(name, batch_size), dev) for name in names}
     runners['literal_alg1'] = LiteralAlg1(spec, _config('dnce', batch_size), dev)
     batches = {}
     for name, runner in runners.items():
-        sampler = runner.sample_batch if isinstance(runner, Agent) else (
-            lambda replay, rng: replay.sample(batch_size, 0.99, rng))
-        batches[name] = [sampler(replay, rng) for _ in range(4)]
+        if isinstance(runner, Agent):
+            batches[name] = [runner.sample_batch(replay, rng) for _ in range(4)]
+        else:
+            batches[name] = [replay.sample(batch_size, 0.99, rng) for _ in range(4)]
 
     flops = {}
     for name, runner in runners.items():
@@ -143,35 +163,39 @@ def run_update_bench(batch_size: int = 256, seconds: float = 1.0, rounds: int = 
             runner.update(batches[name][0])
         flops[name] = counter.get_total_flops()
 
-    size = 2048
+    # The dense-matmul reference, and a GEMM the shape of the encoders' last layer.
+    size, config = matmul_size, TrainConfig()
     a, b = (torch.randn(size, size, device=dev) for _ in range(2))
-    gemm = (torch.randn(batch_size, 256, device=dev), torch.randn(256, 21 * 64, device=dev))
+    width, out = config.hidden[-1], config.bins * config.repr_dim
+    x, w = torch.randn(batch_size, width, device=dev), torch.randn(width, out, device=dev)
     rates: dict[str, list[float]] = {name: [] for name in [*runners, 'matmul', 'gemm']}
-    for _ in range(rounds):
+    for _ in range(rounds):  # interleaved, so load drift hits every entry alike
         for name, runner in runners.items():
-            cycle = iter(range(10 ** 9))
-            rates[name].append(_rate(
-                lambda: runner.update(batches[name][next(cycle) % 4]), seconds, dev))
+            cycle = itertools.cycle(batches[name])
+            rates[name].append(_rate(lambda: runner.update(next(cycle)), seconds, dev))
         rates['matmul'].append(_rate(lambda: a @ b, seconds / 2, dev) * 2 * size ** 3 / 1e9)
-        rates['gemm'].append(_rate(lambda: gemm[0] @ gemm[1], seconds / 2, dev)
-                             * 2 * batch_size * 256 * 21 * 64 / 1e9)
+        rates['gemm'].append(_rate(lambda: x @ w, seconds / 2, dev)
+                             * 2 * batch_size * width * out / 1e9)
     median = {name: statistics.median(values) for name, values in rates.items()}
     updates = {name: median[name] for name in runners}
     gflops = {name: updates[name] * flops[name] / 1e9 for name in runners}
     matmul = median['matmul']
-    ratios = {'dnce_vs_literal': updates['dnce'] / updates['literal_alg1']}
-    ratios['dnce_vs_matmul'] = gflops['dnce'] / matmul
+    ratios = {'dnce_vs_literal': updates['dnce'] / updates['literal_alg1'],
+              'dnce_vs_matmul': gflops['dnce'] / matmul}
     for name in ('dnce_tc', 'dnce_tc1'):
         if name in updates:
             ratios[f'{name}_overhead'] = updates['dnce'] / updates[name] - 1.0
+    met = {k: (v >= TARGETS[k][0]) if TARGETS[k][1] == '>=' else (v <= TARGETS[k][0])
+           for k, v in ratios.items()}
     result = {
         'ratios': {k: round(v, 3) for k, v in ratios.items()},
-        'targets': TARGETS,
+        'targets': {k: f'{op} {bound}' for k, (bound, op) in TARGETS.items()},
+        'targets_met': met,
         'updates_per_s': {k: round(v, 2) for k, v in updates.items()},
         'gflop_per_update': {k: round(v / 1e9, 3) for k, v in flops.items()},
         'achieved_gflops': {k: round(v, 1) for k, v in gflops.items()},
         'matmul_gflops': round(matmul, 1),
-        'gemm_256x256x1344_gflops': round(median['gemm'], 1),
+        f'gemm_{batch_size}x{width}x{out}_gflops': round(median['gemm'], 1),
         'batch_size': batch_size, 'rounds': rounds, 'device': str(dev),
         'threads': torch.get_num_threads(),
     }
@@ -182,13 +206,24 @@ def run_update_bench(batch_size: int = 256, seconds: float = 1.0, rounds: int = 
             print(f'{name:<22}{updates[name]:>10.1f}{flops[name] / 1e9:>11.3f}'
                   f'{gflops[name]:>9.1f}{100 * gflops[name] / matmul:>9.0f}%'
                   f'{updates[name] / updates["literal_alg1"]:>11.2f}')
-        print(f'dense {size}^3 matmul: {matmul:.1f} GFLOP/s; {batch_size}x256x1344 GEMM: '
+        print(f'dense {size}^3 matmul: {matmul:.1f} GFLOP/s; {batch_size}x{width}x{out} GEMM: '
               f'{median["gemm"]:.1f} GFLOP/s; {torch.get_num_threads()} threads, {dev}')
+        print('ratios: ' + ', '.join(f'{k} {v:.2f} (target {result["targets"][k]}'
+                                     f'{"" if met[k] else ", MISSED"})'
+                                     for k, v in ratios.items()))
     return result
 
 
-def main() -> None:
-    print(json.dumps(run_update_bench()))
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
+    parser.add_argument('--threads', type=int, default=None, help='torch intra-op threads')
+    parser.add_argument('--seconds', type=float, default=1.0, help='per entry and round')
+    parser.add_argument('--rounds', type=int, default=3)
+    parser.add_argument('--device', default=None, help="'cpu', 'cuda' (default: CUDA if any)")
+    args = parser.parse_args(argv)
+    print(json.dumps(run_update_bench(seconds=args.seconds, rounds=args.rounds,
+                                      device=args.device, threads=args.threads)))
 
 
 if __name__ == '__main__':

@@ -26,7 +26,8 @@ class TrainConfig:
     num_envs: int = 4
     updates_per_env_step: float = 1.0
     alpha: float = 0.0
-    consistency_weight: float = 0.0
+    # None: 1.0 for the consistency algorithms (dnce_tc, dnce_tc1), 0.0 for the others.
+    consistency_weight: float | None = None
     eval_every: int = 5000
     eval_episodes: int = 20
 
@@ -49,6 +50,12 @@ class TrainConfig:
         config = cls(**values)
         config.validate()
         return config
+
+    def __post_init__(self):
+        if self.consistency_weight is None:
+            from training.algorithms import ALGORITHMS
+            algo = ALGORITHMS.get(self.algo)
+            self.consistency_weight = 1.0 if algo is not None and algo.consistency else 0.0
 
     def validate(self) -> None:
         if self.bins < 1:

@@ -1,4 +1,5 @@
-"""Every algorithm's losses, one function each, written against the paper's equations.
+"""
+Every algorithm's losses, one function each, written against the paper's equations.
 
 Conventions: ``logits`` are sigmoid (or softmax) logits; a loss is a scalar mean over the
 batch; nothing here samples or touches a network, so each loss can be checked by hand.
@@ -14,7 +15,8 @@ def _off_diagonal(batch: int, like: torch.Tensor) -> torch.Tensor:
 
 
 def dnce_critic_loss(own_bin_logits: torch.Tensor) -> torch.Tensor:
-    """Binary NCE per bin (Eq. 3, with the catch-all of Eq. 10).
+    """
+    Binary NCE per bin (Eq. 3, with the catch-all of Eq. 10).
 
     ``own_bin_logits[i, j] = logits[i, j, H_i]`` where ``logits`` is the (B, B, h) classifier
     of Alg. 2, goal ``j`` is the relabelled future state of row ``j`` and ``H_i`` is the bin of
@@ -32,7 +34,8 @@ def dnce_critic_loss(own_bin_logits: torch.Tensor) -> torch.Tensor:
 
 def temporal_consistency_loss(logits: torch.Tensor, target_log_ratio: torch.Tensor,
                               valid: torch.Tensor) -> torch.Tensor:
-    """Eq. 14 / 18 (and App. C.1's catch-all): BCE towards the future step's prediction.
+    """
+    Eq. 14 / 18 (and App. C.1's catch-all): BCE towards the future step's prediction.
 
     ``logits[i]`` is C(s_t, a_t, g_i)[H_i] (as a logit), ``target_log_ratio[i]`` the log of
     the ratio w that the consistency identity gives from step t+k
@@ -48,8 +51,10 @@ def temporal_consistency_loss(logits: torch.Tensor, target_log_ratio: torch.Tens
 
 
 def cnce_critic_loss(logits: torch.Tensor) -> torch.Tensor:
-    """Contrastive NCE, as the official contrastive RL code: sigmoid BCE over the (B, B)
-    logits with identity labels, averaged over all B^2 entries.
+    """
+    Contrastive NCE, as the official contrastive RL code.
+
+    Sigmoid BCE over the (B, B) logits with identity labels, averaged over all B^2 entries.
 
     Unlike ``dnce_critic_loss`` the negatives are not re-weighted, so the optimum is
     exp(logit) = p(s+ = g | s, a) / ((B-1) p(g)): a constant shift that the actor ignores.
@@ -59,7 +64,8 @@ def cnce_critic_loss(logits: torch.Tensor) -> torch.Tensor:
 
 
 def ensemble_critic_loss(pairwise_logits: torch.Tensor) -> torch.Tensor:
-    """Last-layer ensemble (App. D.3): the contrastive NCE loss applied to every bin.
+    """
+    Last-layer ensemble (App. D.3): the contrastive NCE loss applied to every bin.
 
     ``pairwise_logits`` is the (B, B, h) tensor of Alg. 2. Every bin is trained to recognise
     the same relabelled goal, whatever its offset, so the h heads are an ensemble of
@@ -73,7 +79,8 @@ def ensemble_critic_loss(pairwise_logits: torch.Tensor) -> torch.Tensor:
 
 def c_learning_critic_loss(positive_logits: torch.Tensor, negative_logits: torch.Tensor,
                            weight: torch.Tensor, gamma: float) -> torch.Tensor:
-    """C-learning's TD classifier loss (Eysenbach et al. 2020; official contrastive RL code).
+    """
+    C-learning's TD classifier loss (Eysenbach et al. 2020; official contrastive RL code).
 
     ``positive_logits`` (B, twins): C(s_t, a_t, g = s_{t+1}), label 1 with weight (1 - gamma).
     ``negative_logits`` (B, twins): C(s_t, a_t, g) for a random goal g, label 0 with weight 1
@@ -104,7 +111,8 @@ def distance_classifier_loss(logits: torch.Tensor, bins: torch.Tensor) -> torch.
 
 def goal_conditioned_actor_loss(score: torch.Tensor, log_prob: torch.Tensor,
                                 alpha: float | torch.Tensor) -> torch.Tensor:
-    """SAC actor loss on the critic's score of the actor's action: E[alpha log pi - score].
+    """
+    SAC actor loss on the critic's score of the actor's action: E[alpha log pi - score].
 
     For the NCE family ``score`` is log Q. The paper's Alg. 1 maximises Q (Eq. 12) itself; we
     maximise log Q, which has the same maximiser for every (s, g), does not let easy goals
@@ -116,7 +124,8 @@ def goal_conditioned_actor_loss(score: torch.Tensor, log_prob: torch.Tensor,
 
 def alpha_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor,
                target_entropy: float) -> torch.Tensor:
-    """Learned entropy coefficient, as the official code: alpha * sg(-log pi - target).
+    """
+    Learned entropy coefficient, as the official code: alpha * sg(-log pi - target).
 
     Its gradient raises alpha while the policy's entropy is below ``target_entropy``.
     """

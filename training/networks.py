@@ -18,7 +18,8 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
 
 
 class AtariTorso(nn.Module):
-    """The Atari CNN (Mnih et al. 2015; paper App. E): 32 8x8/4, 64 4x4/2, 64 3x3/1, ReLU.
+    """
+    The Atari CNN (Mnih et al. 2015; paper App. E): 32 8x8/4, 64 4x4/2, 64 3x3/1, ReLU.
 
     Takes images (B, H, W, C) or flattened (B, H*W*C) with values in [0, 255] (uint8 or
     float) and returns flat features (B, ``out_dim``); the dense layers that follow are the
@@ -43,7 +44,8 @@ class AtariTorso(nn.Module):
 
 
 class DistributionalCritic(nn.Module):
-    """Alg. 2: sa- and g-encoders whose per-bin inner products are the classifier logits.
+    """
+    Alg. 2: sa- and g-encoders whose per-bin inner products are the classifier logits.
 
     ``logits[i, j, k]`` is the logit that goal ``j`` is reached exactly ``k+1`` steps after
     ``(s_i, a_i)`` (the last bin: after ``h`` or more steps). ``bins=1`` is the contrastive NCE
@@ -88,7 +90,8 @@ class DistributionalCritic(nn.Module):
 
     @staticmethod
     def own_bin_logits(sa_repr, g_repr, bins):
-        """``pairwise_logits(sa, g)[i, j, bins[i]]`` for all i, j, as one dense matmul.
+        """
+        ``pairwise_logits(sa, g)[i, j, bins[i]]`` for all i, j, as one dense matmul.
 
         Row i's representation is zeroed outside its own bin, so the flat (h * repr_dim) inner
         product with every goal picks exactly bin ``bins[i]``: the B x B x h tensor of Alg. 2
@@ -98,20 +101,21 @@ class DistributionalCritic(nn.Module):
         masked = (sa_repr * one_hot[:, :, None]).flatten(1)
         return masked @ g_repr.flatten(1).T
 
-    def own_bin_forward(self, state, action, goal, bins):
-        """``own_bin_logits`` of (s, a, g) and the goal representations, computed cheaply.
+    def own_bin_forward(self, state, action, goal, bins, grouped: bool | None = None):
+        """
+        ``own_bin_logits`` of (s, a, g) and the goal representations, computed cheaply.
 
         The critic loss of DNCE needs only bin ``bins[i]`` of row i's sa representation, so on
         the CPU we group the rows by bin and compute, per bin, just that bin's 64 outputs of
         the sa encoder's last layer and their products with every goal: ~1/h of the dense
-        work, in h small GEMMs. A GPU does the dense masked GEMM faster than h launches.
-        Returns ``(own_bin (B, B), g_repr (B, h, d))``; equal to ``own_bin_logits`` of
-        ``encode`` up to float rounding.
+        work, in h small GEMMs. A GPU does the dense masked GEMM faster than h launches, so
+        ``grouped=None`` groups on the CPU only. Returns ``(own_bin (B, B), g_repr (B, h, d))``,
+        equal to ``own_bin_logits`` of ``encode`` up to float rounding either way.
         """
         g_repr = self.encode_g(goal)
         features = self.sa_encoder[:-1](torch.cat([self._features(state), action], dim=-1))
         head = self.sa_encoder[-1]
-        if features.device.type != 'cpu':
+        if not (features.device.type == 'cpu' if grouped is None else grouped):
             sa_repr = head(features).view(-1, self.bins, self.repr_dim)
             return self.own_bin_logits(sa_repr, g_repr, bins), g_repr
         order = torch.argsort(bins, stable=True)
@@ -152,11 +156,12 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 class TanhGaussianActor(nn.Module):
-    """SAC policy pi(a | s, g): a Gaussian squashed by tanh into the [-1, 1] action box.
+    """
+    SAC policy pi(a | s, g): a Gaussian squashed by tanh into the [-1, 1] action box.
 
-    ``image_shape`` (H, W, C) of the state: the observation is then two flattened images
-    (state, goal); they are stacked along channels into an Atari CNN (as the official code)
-    before the MLP ``torso``.
+    ``image_shape`` (H, W, C) of the state: the observation is then the state and goal images
+    stacked along channels, (B, H, W, 2C) as the image tasks emit it (or that, flattened),
+    and goes through an Atari CNN (as the official code) before the MLP ``torso``.
     """
 
     def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...] = (256, 256),
@@ -176,11 +181,7 @@ class TanhGaussianActor(nn.Module):
         self.log_std = nn.Linear(width, action_dim)
 
     def _features(self, obs):
-        if not hasattr(self, 'cnn'):
-            return obs
-        height, width, channels = self.cnn.image_shape
-        state, goal = obs.reshape(-1, 2, height, width, channels // 2).unbind(1)
-        return self.cnn(torch.cat([state, goal], dim=-1))
+        return self.cnn(obs) if hasattr(self, 'cnn') else obs
 
     def distribution(self, obs):
         features = self.torso(self._features(obs))

@@ -1,4 +1,5 @@
-"""Quantities derived from a distributional critic, as the paper defines them.
+"""
+Quantities derived from a distributional critic, as the paper defines them.
 
 Bins are 0-based here: bin ``k < h-1`` is "reached exactly ``k+1`` steps later" and bin ``h-1``
 is the catch-all "``h`` or more steps later" (Eq. 10-11). Every function works on the last
@@ -17,7 +18,8 @@ def bin_of_offset(offset: torch.Tensor, bins: int) -> torch.Tensor:
 
 
 def horizon_prior(bins: int, gamma: float, dtype=torch.float32, device=None) -> torch.Tensor:
-    """P(H = k) for H ~ Geom(gamma) on {1, 2, ...}, the last bin holding P(H >= h).
+    """
+    P(H = k) for H ~ Geom(gamma) on {1, 2, ...}, the last bin holding P(H >= h).
 
     These are also the weights of Eq. 12: (1-gamma) gamma^(k-1) for k < h and gamma^(h-1)
     for the catch-all. They sum to one.
@@ -51,7 +53,8 @@ def distance_distribution(logits: torch.Tensor, gamma: float) -> torch.Tensor:
 
 
 def expected_bin_distance(probs: torch.Tensor) -> torch.Tensor:
-    """Mean of a distribution over the bins in steps, the catch-all counted as h (Sec. 4.3).
+    """
+    Mean of a distribution over the bins in steps, the catch-all counted as h (Sec. 4.3).
 
     Counting the catch-all as h steps makes this a lower bound on the true mean distance; the
     paper notes the exact mean is ill-defined for goals that may never be reached.
@@ -70,6 +73,7 @@ def expected_distance(logits: torch.Tensor, gamma: float) -> torch.Tensor:
 # For a row whose goal g = s_{t+H} fell in bin b and an intermediate step k < H, the Bayes
 # optimal ratios satisfy (Eq. 13, 17) w_b(s_t, a_t, g) = E[w_{b-k}(s_{t+k}, a_{t+k}, g)]: the
 # same goal, k steps closer. For the catch-all the identity needs more than one future bin.
+# (1-based bins in this derivation, as in the paper: bin h is the catch-all.)
 # Writing W_d for the exact d-step ratio, the catch-all is (Eq. 11)
 #     w_catch(t) = sum_{d >= h} (1-gamma) gamma^(d-h) W_d(t),
 # and W_d(t) = E[W_{d-k}(t+k)]. The offsets d-k run over {h-k, ..., h-1} (real bins of the
@@ -79,6 +83,14 @@ def expected_distance(logits: torch.Tensor, gamma: float) -> torch.Tensor:
 # i.e. Eq. 12's weights for k+1 bins applied to the last k+1 bins of the future step. The
 # target depends on k only, not on where H-k falls: the catch-all stands for every H >= h.
 # The identity exists only for k <= h-1 (for k >= h part of the catch-all lies before t+k).
+#
+# Caveats of the paper's objective (Eq. 14, 18), which we keep as written: it is applied at
+# the relabelled goal, so s_{t+k} is drawn given that g is reached at t+H, and the target is
+# matched in probability (a soft label C = w/(1+w)) rather than in ratio. Both are exact when
+# s_{t+k} is fixed by (s_t, a_t, g, H), e.g. deterministic dynamics; with stochastic
+# dynamics the fixed point moves away from Eq. 4 (on the 4-state chain of
+# test_bayes_optimum: up to 0.15 in log w for weight 1, against 0.06 without). The catch-all
+# identity also assumes Eq. 11's geometric tail; truncation to the episode shortens it.
 
 
 def consistency_valid(offset: torch.Tensor, steps: torch.Tensor, bins: int) -> torch.Tensor:
@@ -88,7 +100,8 @@ def consistency_valid(offset: torch.Tensor, steps: torch.Tensor, bins: int) -> t
 
 def consistency_log_weights(own_bins: torch.Tensor, steps: torch.Tensor, bins: int,
                             gamma: float, dtype=torch.float32) -> torch.Tensor:
-    """(B, h) log-weights over the future step's bins whose sum of w is the row's target.
+    """
+    (B, h) log-weights over the future step's bins whose sum of w is the row's target.
 
     A real bin b maps to the future bin b-k with weight 1; the catch-all maps to the last k+1
     future bins with Eq. 12's weights for k+1 bins (see above). Rows without a valid target

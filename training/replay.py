@@ -26,9 +26,11 @@ class EpisodeReplay:
     T rows, the actions a_0..a_{T-1}. Keeping s_T lets the final state serve as a goal.
     """
 
-    def __init__(self, state_dim: int, action_dim: int, capacity: int):
+    def __init__(self, state_dim: int, action_dim: int, capacity: int,
+                 state_dtype=np.float32):
+        # Image states are kept as uint8: 4x less memory than float32 for 64x64x3 frames.
         self.capacity = int(capacity)
-        self.states = np.zeros((self.capacity, state_dim), dtype=np.float32)
+        self.states = np.zeros((self.capacity, state_dim), dtype=state_dtype)
         self.actions = np.zeros((self.capacity, action_dim), dtype=np.float32)
         self.episode_start = np.zeros(0, dtype=np.int64)
         self.episode_steps = np.zeros(0, dtype=np.int64)

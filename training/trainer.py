@@ -24,7 +24,8 @@ from training.evaluation import evaluate
 from training.replay import EpisodeReplay
 
 CSV_FIELDS = ('env_steps', 'updates', 'wall_s', 'eval_success', 'eval_steps_to_goal',
-              'eval_final_distance', 'critic_loss', 'actor_loss', 'critic_accuracy', 'entropy')
+              'eval_final_distance', 'critic_loss', 'actor_loss', 'critic_accuracy', 'entropy',
+              'consistency_loss', 'td_weight', 'alpha')
 
 
 class NonFiniteLoss(RuntimeError):
@@ -33,15 +34,28 @@ class NonFiniteLoss(RuntimeError):
 
 def _save(out_dir: Path, agent: Agent, replay: EpisodeReplay, counters: dict,
           rng: np.random.Generator) -> None:
-    checkpoint.save(out_dir / 'checkpoint.safetensors',
-                    {'actor': agent.actor, 'critic': agent.critic},
-                    {'actor': agent.actor_optimizer, 'critic': agent.critic_optimizer},
+    checkpoint.save(out_dir / 'checkpoint.safetensors', _modules(agent), _optimizers(agent),
                     {'config': agent.config.to_dict(), 'task': agent.spec.name,
                      'counters': counters, 'rng': rng.bit_generator.state,
                      'torch_rng': torch.get_rng_state().tolist()})
     tmp = out_dir / 'replay.tmp.npz'
     np.savez(tmp, **replay.state_dict())
     tmp.replace(out_dir / 'replay.npz')
+
+
+def _parse_cell(key: str, value: str | None):
+    if value in (None, ''):
+        return float('nan')  # a column this run's algorithm does not report
+    return int(float(value)) if key in ('env_steps', 'updates') else float(value)
+
+
+def _modules(agent: Agent) -> dict:
+    return {'actor': agent.actor, 'critic': agent.critic, **agent.extra_modules()}
+
+
+def _optimizers(agent: Agent) -> dict:
+    return {'actor': agent.actor_optimizer, 'critic': agent.critic_optimizer,
+            **agent.extra_optimizers()}
 
 
 def _plot(out_dir: Path, rows: list[dict]) -> None:
@@ -67,13 +81,13 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False,
     rng = np.random.default_rng(config.seed)
     spec = tasks.get_spec(config.task)
     agent = Agent(spec, config, pick_device(device))
-    replay = EpisodeReplay(spec.state_dim, spec.action_dim, config.replay_capacity)
+    replay = EpisodeReplay(spec.state_dim, spec.action_dim, config.replay_capacity,
+                           np.uint8 if spec.is_image else np.float32)
     counters = {'env_steps': 0, 'updates': 0, 'wall_s': 0.0, 'episodes': 0}
     rows: list[dict] = []
     if resume:
         tensors, meta = checkpoint.read(out_dir / 'checkpoint.safetensors')
-        checkpoint.load_into(tensors, {'actor': agent.actor, 'critic': agent.critic},
-                             {'actor': agent.actor_optimizer, 'critic': agent.critic_optimizer})
+        checkpoint.load_into(tensors, _modules(agent), _optimizers(agent))
         counters = meta['counters']
         rng.bit_generator.state = meta['rng']
         torch.set_rng_state(torch.tensor(meta['torch_rng'], dtype=torch.uint8))
@@ -81,8 +95,7 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False,
             replay.load_state_dict(saved)
         if (out_dir / 'progress.csv').exists():
             with open(out_dir / 'progress.csv') as f:
-                rows = [{k: int(float(v)) if k in ('env_steps', 'updates') else float(v)
-                         for k, v in r.items()} for r in csv.DictReader(f)]
+                rows = [{k: _parse_cell(k, v) for k, v in r.items()} for r in csv.DictReader(f)]
     agent.updates = counters['updates']
 
     envs = [tasks.make(config.task) for _ in range(config.num_envs)]
@@ -91,7 +104,7 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False,
     episode_seed = config.seed * 100_003 + counters['episodes']
     obs = np.stack([env.reset(seed=episode_seed + i)[0] for i, env in enumerate(envs)])
     counters['episodes'] += len(envs)
-    traj_states = [[o[:spec.state_dim]] for o in obs]
+    traj_states = [[spec.state_from_obs(o)] for o in obs]
     traj_actions: list[list] = [[] for _ in envs]
 
     start = time.perf_counter() - counters['wall_s']
@@ -105,12 +118,12 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False,
         for i, env in enumerate(envs):
             next_obs, _, terminated, truncated, _ = env.step(actions[i])
             traj_actions[i].append(actions[i])
-            traj_states[i].append(next_obs[:spec.state_dim])
+            traj_states[i].append(spec.state_from_obs(next_obs))
             if terminated or truncated:
                 replay.add_episode(np.array(traj_states[i]), np.array(traj_actions[i]))
                 next_obs, _ = env.reset(seed=config.seed * 100_003 + counters['episodes'])
                 counters['episodes'] += 1
-                traj_states[i], traj_actions[i] = [next_obs[:spec.state_dim]], []
+                traj_states[i], traj_actions[i] = [spec.state_from_obs(next_obs)], []
             obs[i] = next_obs
         counters['env_steps'] += len(envs)
         bar.update(len(envs))
@@ -118,7 +131,7 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False,
         if replay.num_transitions >= config.min_replay:
             update_credit += len(envs) * config.updates_per_env_step
             while update_credit >= 1.0:
-                metrics = agent.update(replay.sample(config.batch_size, config.gamma, rng))
+                metrics = agent.update(agent.sample_batch(replay, rng))
                 update_credit -= 1.0
                 if not all(math.isfinite(v) for v in metrics.values()):
                     raise NonFiniteLoss(

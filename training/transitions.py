@@ -1,4 +1,5 @@
-"""Batches with the later steps that TD and temporal-consistency algorithms need.
+"""
+Batches with the later steps that TD and temporal-consistency algorithms need.
 
 ``sample_with_steps`` draws exactly what ``EpisodeReplay.sample`` draws (same episodes, same
 t, same relabelled offset H, in the same order from ``rng``) and adds, from the same episode:

@@ -1,0 +1,122 @@
+"""
+``dnce bench ingest``: what one learner_node ingests from N robots, and its updates meanwhile.
+
+For each N (side by side, in one run) a fresh learner_node starts with its replay pre-filled
+from a bag (so it updates from the first second), then N sim_bridge + policy_node pairs in
+training mode feed it. Over a fixed window we read the learner's counters: transitions
+ingested per second, updates per second, and afterwards the share of transitions lost, checked
+against what the sims say they produced (their episode_end log lines). N = 0 is the learner
+updating alone. The rate limit is off: the robots run as fast as they can.
+"""
+from __future__ import annotations
+
+import re
+import tempfile
+import time
+from pathlib import Path
+
+from dnce_ros.learn import read_json, start_learner, start_robots, wait_for_actor
+from dnce_ros.processes import ProcessGroup, ros_environment, wait_until
+
+ENDED = re.compile(r'episode \d+ ended: \w+ after (\d+) steps')
+
+
+def _status(out: Path) -> dict:
+    return read_json(out / 'status.json') or {}
+
+
+def _produced(log_dir: Path, robots: int) -> int:
+    total = 0
+    for i in range(robots):
+        log = log_dir / f'sim_bridge_robot_{i}.log'
+        if log.exists():
+            total += sum(int(m.group(1)) for m in ENDED.finditer(log.read_text()))
+    return total
+
+
+def measure(task: str, robots: int, seconds: float, config: str, bag: Path, root: Path,
+            env: dict) -> dict:
+    out, log_dir = root / f'learner_{robots}', root / f'logs_{robots}'
+    with ProcessGroup() as group:
+        learner = start_learner(group, out, env, log_dir, task=task, robots=max(robots, 1),
+                                config=config, bags=f'[{bag}]', rate_limit=False, eval_every=0,
+                                checkpoint_every=10**9, actor_every=500, save_replay=False,
+                                min_replay=1000)
+        actor = wait_for_actor(out, group, timeout=180.0)
+        start_robots(group, task, robots, actor, 0, env, log_dir)
+        wait_until(lambda: all(r.get('episodes', 0) >= 1
+                               for r in _status(out).get('robots', {}).values()) or not robots,
+                   120.0, group=group, what='every robot to finish an episode')
+        time.sleep(1.0)
+        first = _status(out)
+        time.sleep(seconds)
+        last = _status(out)
+        group.check()
+        # Stop the policies first: the sims then wait, and no episode ends half-sent.
+        for child in group.children:
+            if child.name.startswith('policy_node'):
+                child.stop()
+        time.sleep(1.0)
+        for child in group.children:
+            if child.name.startswith('sim_bridge'):
+                child.stop()
+        time.sleep(2.0)
+        final = _status(out)
+        learner.stop(timeout=20.0)
+    dt = max(last['time'] - first['time'], 1e-9)
+    ingested = final.get('live_transitions', 0)
+    joined = sum(r.get('joined_mid_episode', 0) for r in final.get('robots', {}).values())
+    lost = final.get('lost_transitions', 0)
+    produced = _produced(log_dir, robots)
+    return {'robots': robots,
+            'transitions_per_s': round((last['live_transitions'] - first['live_transitions'])
+                                       / dt, 1),
+            'updates_per_s': round((last['updates'] - first['updates']) / dt, 1),
+            'produced': produced, 'ingested': ingested, 'lost': lost,
+            'joined_mid_episode': joined,
+            'unaccounted': produced - ingested - lost - joined,
+            'lost_share': round(lost / max(final.get('announced_transitions', 0), 1), 6),
+            'window_s': round(dt, 1)}
+
+
+def run_ingest_bench(task: str = 'fetch_reach', robots=(0, 1, 2, 4), seconds: float = 20.0,
+                     config: str = '') -> dict:
+    import os
+
+    from dnce_ros.bags import random_rollouts, write_rollout_bag
+    from sim_bridge.tasks import get_spec
+    env = ros_environment()
+    env.setdefault('OMP_NUM_THREADS', '1')
+    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
+    rows = []
+    with tempfile.TemporaryDirectory(prefix='dnce_ingest_') as tmp:
+        root = Path(tmp)
+        bag = root / 'prefill'
+        write_rollout_bag(bag, get_spec(task), random_rollouts(task, 2000))
+        for n in robots:
+            rows.append(measure(task, n, seconds, config, bag, root, env))
+    by = {r['robots']: r for r in rows}
+    figures: dict = {}
+    if 1 in by:
+        for n in by:
+            if n > 1:
+                figures[f'ingest_{n}_vs_1'] = round(by[n]['transitions_per_s']
+                                                    / max(by[1]['transitions_per_s'], 1e-9), 2)
+    if 0 in by:
+        for n in by:
+            if n > 0:
+                figures[f'updates_{n}_robots_vs_alone'] = round(
+                    by[n]['updates_per_s'] / max(by[0]['updates_per_s'], 1e-9), 2)
+    figures['lost_share_max'] = max((r['lost_share'] for r in rows if r['robots']), default=0.0)
+    figures['unaccounted_max'] = max((abs(r['unaccounted']) for r in rows), default=0)
+    figures.update(task=task, seconds=seconds, rows=rows)
+    return figures
+
+
+def print_table(figures: dict) -> None:
+    print(f'\n{"robots":>6}  {"transitions/s":>13}  {"updates/s":>9}  {"produced":>8}  '
+          f'{"ingested":>8}  {"lost":>4}  {"lost share":>10}  {"joined late":>11}')
+    for r in figures['rows']:
+        print(f'{r["robots"]:>6}  {r["transitions_per_s"]:>13.1f}  {r["updates_per_s"]:>9.1f}  '
+              f'{r["produced"]:>8}  {r["ingested"]:>8}  {r["lost"]:>4}  '
+              f'{r["lost_share"]:>10.4f}  {r["joined_mid_episode"]:>11}')

@@ -1,0 +1,386 @@
+"""
+learner_node: trains from the topics of one or many robots, live and from rosbag2.
+
+For each robot (its own namespace, or ``robot_0`` ... ``robot_{N-1}`` with ``robots:=N``) it
+subscribes ``observation``, ``action``, ``episode_end`` and ``goal``, pairs every (s, a, s')
+exactly by stamp into whole episodes (``dnce_ros.episodes``) and trains the configured
+algorithm in a worker thread at ``updates_per_env_step`` (``dnce_ros.learning``), so callbacks
+never wait on an update. Each new actor is written atomically to ``<out_dir>/actor.safetensors``
+and its path announced on ``policy_update`` (std_msgs/String, latched) in every robot's
+namespace. ``collect`` (std_msgs/Bool, latched) tells the robots' policy nodes to pause while
+the learner is more than ``max_lead`` transitions behind its update-to-data ratio.
+``learner_status`` (diagnostic_msgs/DiagnosticArray, 1 Hz) and ``<out_dir>/status.json`` report
+the counters, including every message that was dropped and why.
+"""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, String
+
+from dnce_ros import learner_qos, messages
+from dnce_ros.bags import BagError, episodes_from_bags, robot_namespaces
+from dnce_ros.episodes import EpisodeAssembler, feed_message
+
+# TrainConfig fields that may be set as parameters (unset: from the config file).
+OVERRIDES = {'algo': Parameter.Type.STRING, 'seed': Parameter.Type.INTEGER,
+             'batch_size': Parameter.Type.INTEGER, 'min_replay': Parameter.Type.INTEGER,
+             'updates_per_env_step': Parameter.Type.DOUBLE,
+             'learning_rate': Parameter.Type.DOUBLE, 'hidden': Parameter.Type.INTEGER_ARRAY,
+             'bins': Parameter.Type.INTEGER, 'repr_dim': Parameter.Type.INTEGER,
+             'replay_capacity': Parameter.Type.INTEGER, 'eval_every': Parameter.Type.INTEGER,
+             'eval_episodes': Parameter.Type.INTEGER}
+
+
+class StartupError(Exception):
+    """A configuration problem that must stop the node before it runs."""
+
+
+class LearnerFailed(Exception):
+    """The training thread stopped on an error; the node exits non-zero."""
+
+
+def _describe(text: str) -> ParameterDescriptor:
+    return ParameterDescriptor(description=text, read_only=True)
+
+
+class Robot:
+    """One robot's subscriptions, publishers and assembler."""
+
+    def __init__(self, node: 'LearnerNode', namespace: str):
+        self.namespace = namespace or '/'
+        prefix = namespace.strip('/')
+
+        def name(topic):
+            return f'{prefix}/{topic}' if prefix else topic
+        spec = node.spec
+        self.assembler = EpisodeAssembler(spec.state_dim, spec.action_dim, self.namespace,
+                                          patience=node.patience)
+        self.update_pub = node.create_publisher(String, name('policy_update'),
+                                                learner_qos.UPDATE_QOS)
+        self.collect_pub = node.create_publisher(Bool, name('collect'), learner_qos.UPDATE_QOS)
+        for kind, msg_type in (('observation', JointState), ('action', JointState),
+                               ('episode_end', DiagnosticArray)):
+            node.create_subscription(msg_type, name(kind),
+                                     lambda msg, kind=kind: node.on_message(self, kind, msg),
+                                     learner_qos.INGEST_QOS)
+        node.create_subscription(PoseStamped, name('goal'), self.on_goal, messages.GOAL_QOS)
+        self.goals = 0
+
+    def on_goal(self, msg) -> None:
+        self.goals += 1
+
+
+class LearnerNode(Node):
+    def __init__(self):
+        super().__init__('learner_node')
+        p = self.declare_parameter
+        task = p('task', 'fetch_reach', _describe('Task name from sim_bridge.tasks.TASKS.')).value
+        robots = p('robots', 0, _describe(
+            '0: one robot, topics in this node\'s namespace; N: robots in namespaces '
+            '<robot_prefix>0 .. <robot_prefix>N-1.')).value
+        prefix = p('robot_prefix', 'robot_', _describe('Namespace prefix of the robots.')).value
+        config_path = p('config', '', _describe(
+            'YAML hyper-parameters (dnce train --config); empty = config/dnce.yaml.')).value
+        self.out_dir = Path(p('out_dir', 'runs/learner', _describe(
+            'Checkpoints, actor, replay, progress.csv and status.json go here.')).value)
+        resume = p('resume', True, _describe(
+            'Continue from out_dir/checkpoint.safetensors when it exists.')).value
+        device = p('device', 'auto', _describe("'auto' (CUDA when present), 'cpu' or 'cuda'.")
+                   ).value
+        threads = p('torch_threads', 1, _describe(
+            'torch CPU threads of the updates (0 = torch default).')).value
+        self.bags = list(p('bags', Parameter.Type.STRING_ARRAY, _describe(
+            'rosbag2 directories to train on before (and besides) live data.')).value or [])
+        self.actor_every = p('actor_every', 200, _describe(
+            'Updates between actor announcements on policy_update.')).value
+        self.checkpoint_every = p('checkpoint_every', 1000, _describe(
+            'Updates between full checkpoints (networks, optimizers, replay).')).value
+        save_replay = p('save_replay', True, _describe(
+            'Write replay.npz with each checkpoint (needed to resume with the data).')).value
+        self.total_env_steps = p('total_env_steps', 0, _describe(
+            'Stop collecting after this many transitions, finish the updates, evaluate and '
+            'checkpoint (0 = run until stopped).')).value
+        self.exit_when_done = p('exit_when_done', False, _describe(
+            'Exit once total_env_steps is reached and the work is saved.')).value
+        self.rate_limit = p('rate_limit', True, _describe(
+            'Pause the robots (collect=false) when they run ahead of the update-to-data '
+            'ratio.')).value
+        self.max_lead = p('max_lead', 200, _describe(
+            'Transitions the robots may run ahead of the updates before they are paused.')
+            ).value
+        self.patience = p('patience', 200, _describe(
+            'Later observations after which an incomplete episode is assembled with what it '
+            'has.')).value
+        status_period = p('status_period', 1.0, _describe('Seconds between status reports.')
+                          ).value
+        overrides = {key: p(key, kind, _describe(f'Overrides {key} of the config file.')).value
+                     for key, kind in OVERRIDES.items()}
+        if overrides.get('hidden') is not None:
+            overrides['hidden'] = tuple(overrides['hidden'])
+
+        from sim_bridge.tasks import get_spec
+        from training.checkpoint import CheckpointError
+        from training.config import TrainConfig
+
+        from dnce_ros.cli import _default_config
+        from dnce_ros.learning import LearnerCore
+        try:
+            self.spec = get_spec(task)
+        except KeyError as exc:
+            raise StartupError(exc.args[0]) from None
+        if self.spec.is_image:
+            raise StartupError(f'{task} is an image task; learner_node learns state tasks '
+                               f'(observation vectors) only')
+        try:
+            self.config = TrainConfig.from_yaml(config_path or _default_config(), task=task,
+                                                **overrides)
+            self.core = LearnerCore(self.config, self.out_dir, device, resume, save_replay,
+                                    threads, log=self.get_logger().warning)
+        except (OSError, ValueError, CheckpointError) as exc:
+            raise StartupError(str(exc)) from None
+        if self.core.resumed_from:
+            r = self.core.resumed_from
+            self.get_logger().info(f'resumed from {r["path"]} at update {r["updates"]}, '
+                                   f'{r["env_steps"]} env steps, {r["replay_transitions"]} '
+                                   f'transitions in replay')
+        self.robots = [Robot(self, ns) for ns in robot_namespaces(robots, prefix)]
+        self.status_pub = self.create_publisher(DiagnosticArray, 'learner_status',
+                                                messages.EVENT_QOS)
+        self.episodes: queue.Queue = queue.Queue()
+        self.announcements: queue.Queue = queue.Queue()
+        self.live_emitted = 0    # transitions handed to the worker (executor thread only)
+        self.live_ingested = 0   # transitions the worker added (worker thread only)
+        self.bag_reports: list[dict] = []
+        self.actor_path = ''
+        self.actor_updates = -1
+        self.checkpoint_updates = -1
+        self.last_eval: dict = {}
+        self.collect = True
+        self._collect_sent: bool | None = None
+        self.done = False
+        self.failure: BaseException | None = None
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self.create_timer(0.02, self.tick)
+        self.create_timer(status_period, self.publish_status)
+        self.worker = threading.Thread(target=self._train_loop, name='learner', daemon=True)
+        self.worker.start()
+        names = ', '.join(r.namespace for r in self.robots)
+        self.get_logger().info(f'task {task}, algo {self.config.algo}, robots {names}; '
+                               f'writing to {self.out_dir}')
+
+    # -- executor thread ------------------------------------------------------------------
+    def on_message(self, robot: Robot, kind: str, msg) -> None:
+        self.core.start_clock()
+        feed_message(robot.assembler, kind, msg, self.spec)
+        for episode in robot.assembler.pop_episodes():
+            self.live_emitted += episode.steps
+            self.episodes.put(episode)
+
+    def collected(self) -> int:
+        """Transitions collected so far: ingested, queued, and paired but not yet ended."""
+        return (self.core.env_steps + (self.live_emitted - self.live_ingested)
+                + sum(r.assembler.seen_transitions - r.assembler.transitions
+                      for r in self.robots))
+
+    def tick(self) -> None:
+        if self.failure is not None:
+            raise LearnerFailed(str(self.failure))
+        while True:
+            try:
+                path = self.announcements.get_nowait()
+            except queue.Empty:
+                break
+            for robot in self.robots:
+                robot.update_pub.publish(String(data=path))
+        if self.done and self.exit_when_done and not self.worker.is_alive():
+            raise SystemExit(0)
+        if not self._ready.is_set():
+            return
+        collect = self._want_collect()
+        if collect != self._collect_sent:
+            self.collect = self._collect_sent = collect
+            for robot in self.robots:
+                robot.collect_pub.publish(Bool(data=collect))
+
+    def _want_collect(self) -> bool:
+        complete = self.core.env_steps + (self.live_emitted - self.live_ingested)
+        if self.total_env_steps and complete >= self.total_env_steps:
+            return False
+        ratio = self.config.updates_per_env_step
+        if not self.rate_limit or ratio <= 0:
+            return True
+        allowed = self.config.min_replay + self.core.updates / ratio + self.max_lead
+        # Hysteresis: resume once half the lead has been caught up.
+        return self.collected() < (allowed if self.collect else allowed - self.max_lead / 2)
+
+    def status(self) -> dict:
+        core = self.core
+        robots = {r.namespace: {**r.assembler.report(), 'goals': r.goals} for r in self.robots}
+        lost = sum(r.get('lost_transitions', 0) for r in robots.values())
+        announced = sum(r['announced_transitions'] for r in robots.values())
+        return {'env_steps': core.env_steps, 'episodes': core.counters['episodes'],
+                'updates': core.updates, 'target_updates': core.target_updates,
+                'replay_transitions': core.replay.num_transitions,
+                'live_transitions': self.live_ingested, 'collected': self.collected(),
+                'collect': self.collect, 'done': self.done, 'actor': self.actor_path,
+                'actor_updates': self.actor_updates,
+                'checkpoint_updates': self.checkpoint_updates,
+                'wall_s': round(core.wall_s(), 2), 'last_eval': self.last_eval,
+                'lost_transitions': lost, 'announced_transitions': announced,
+                'resumed_from': core.resumed_from, 'bags': self.bag_reports, 'robots': robots,
+                'time': time.time()}
+
+    def publish_status(self) -> None:
+        status = self.status()
+        tmp = self.out_dir / 'status.json.tmp'
+        tmp.write_text(json.dumps(status, indent=1))
+        os.replace(tmp, self.out_dir / 'status.json')
+        main = DiagnosticStatus(level=DiagnosticStatus.OK, name='learner',
+                                message='done' if self.done else 'training',
+                                hardware_id=self.get_fully_qualified_name())
+        main.values = [KeyValue(key=k, value=json.dumps(v) if isinstance(v, (dict, list))
+                                else str(v)) for k, v in status.items() if k != 'robots']
+        msg = DiagnosticArray(status=[main])
+        for ns, counts in status['robots'].items():
+            msg.status.append(DiagnosticStatus(
+                level=DiagnosticStatus.OK if not counts.get('lost_transitions')
+                else DiagnosticStatus.WARN, name=f'robot {ns}', hardware_id=ns,
+                values=[KeyValue(key=k, value=str(v)) for k, v in counts.items()]))
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.status_pub.publish(msg)
+
+    # -- worker thread --------------------------------------------------------------------
+    def _announce(self) -> None:
+        self.actor_path = str(self.core.save_actor())
+        self.actor_updates = self.core.updates
+        self.announcements.put(self.actor_path)
+
+    def _checkpoint(self) -> None:
+        self.core.save_checkpoint()
+        self.checkpoint_updates = self.core.updates
+
+    def _load_bags(self) -> None:
+        if not self.bags:
+            return
+        try:
+            episodes, reports, assembled = episodes_from_bags(self.bags, self.spec,
+                                                              self.patience)
+        except BagError as exc:
+            raise LearnerFailed(f'bag refused: {exc}') from None
+        for report in reports:
+            self.get_logger().info(report.summary())
+        for episode in episodes:
+            self.core.add_episode(episode.states, episode.actions)
+        self.bag_reports = [{**r.to_dict(), 'assembled': a}
+                            for r, a in zip(reports, assembled)]
+        self.get_logger().info(f'{len(episodes)} episodes, '
+                               f'{sum(e.steps for e in episodes)} transitions from '
+                               f'{len(self.bags)} bag(s)')
+
+    def _drain(self, timeout: float) -> None:
+        try:
+            episode = self.episodes.get(timeout=timeout)
+        except queue.Empty:
+            return
+        while True:
+            self.core.add_episode(episode.states, episode.actions)
+            self.live_ingested += episode.steps
+            try:
+                episode = self.episodes.get_nowait()
+            except queue.Empty:
+                return
+
+    def _train_loop(self) -> None:
+        try:
+            self._load_bags()
+            self._announce()
+            self._ready.set()
+            while not self._stop.is_set():
+                self._drain(0.0 if self.core.pending_updates else 0.05)
+                if self.core.due_for_eval():
+                    self._evaluate()
+                if self.core.pending_updates:
+                    self.core.update()
+                    if self.core.updates - self.actor_updates >= self.actor_every:
+                        self._announce()
+                    if self.core.updates - self.checkpoint_updates >= self.checkpoint_every:
+                        self._checkpoint()
+                elif (self.total_env_steps and not self.done
+                      and self.core.env_steps >= self.total_env_steps
+                      and self.episodes.empty()):
+                    self._finish()
+            if not self.done:
+                self._announce()
+                self._checkpoint()
+        except BaseException as exc:  # noqa: BLE001 - reported by the executor thread
+            self.get_logger().error(f'training stopped: {exc}')
+            self.failure = exc
+
+    def _evaluate(self) -> None:
+        row = self.core.evaluate()
+        self.last_eval = {k: row[k] for k in ('env_steps', 'updates', 'wall_s', 'eval_success')}
+        self.get_logger().info(f'eval at {row["env_steps"]} env steps, {row["updates"]} '
+                               f'updates: success {row["eval_success"]:.2f}')
+
+    def _finish(self) -> None:
+        if self.config.eval_every > 0 and self.last_eval.get('env_steps') != self.core.env_steps:
+            self._evaluate()
+        self._announce()
+        self._checkpoint()
+        self.done = True
+        self.get_logger().info(f'done: {self.core.env_steps} env steps, {self.core.updates} '
+                               f'updates')
+
+    def stop(self) -> None:
+        """Stop the worker; it writes a final actor and checkpoint."""
+        self._stop.set()
+        self.worker.join()
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    try:
+        node = LearnerNode()
+    except StartupError as exc:
+        print(f'learner_node: {exc}', file=sys.stderr)
+        rclpy.try_shutdown()
+        sys.exit(2)
+    code = 0
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except SystemExit as exc:
+        code = exc.code or 0
+    except LearnerFailed as exc:
+        print(f'learner_node: {exc}', file=sys.stderr)
+        code = 1
+    finally:
+        node.stop()
+        try:
+            node.publish_status()
+        except Exception:  # noqa: BLE001 - the context may be gone after a signal
+            pass
+        node.destroy_node()
+        rclpy.try_shutdown()
+    sys.exit(code)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,94 @@
+"""
+The bag recorder: writes the topics the learner needs to a rosbag2 directory.
+
+Subscribes, for each robot namespace, ``observation``, ``action``, ``episode_end`` and ``goal``
+as serialized messages and writes them unchanged (CDR, log time = receive time) with the
+``rosbags`` library: rosbag2 version 9, mcap (default) or sqlite3. Every ``flush_period``
+seconds the pending data is made durable, so a recorder that is killed loses at most that
+much; a clean stop (SIGINT) writes metadata.yaml. ``ros2 bag record`` of the same topics
+makes an equivalent bag.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+
+from dnce_ros import learner_qos, messages
+from dnce_ros.bags import BagWriter, learner_topics, robot_namespaces
+
+MSG_CLASSES = {'observation': JointState, 'action': JointState, 'goal': PoseStamped,
+               'episode_end': DiagnosticArray}
+# What the publishers offer (stored in the bag, so ``ros2 bag play`` offers the same).
+OFFERED_QOS = {'observation': messages.CONTROL_QOS, 'action': messages.CONTROL_QOS,
+               'goal': messages.GOAL_QOS, 'episode_end': messages.EVENT_QOS}
+GOAL_RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class RecorderNode(Node):
+    def __init__(self, out: str = '', storage: str = '', robots: int | None = None):
+        super().__init__('bag_recorder')
+        p = self.declare_parameter
+        out = out or p('out', 'runs/bag', ParameterDescriptor(
+            description='The bag directory to create (must not exist).', read_only=True)).value
+        storage = storage or p('storage', 'mcap', ParameterDescriptor(
+            description="'mcap' or 'sqlite3'.", read_only=True)).value
+        count = p('robots', 0, ParameterDescriptor(
+            description='0: this namespace; N: namespaces <robot_prefix>0..N-1.',
+            read_only=True)).value if robots is None else robots
+        prefix = p('robot_prefix', 'robot_', ParameterDescriptor(read_only=True)).value
+        period = p('flush_period', 1.0, ParameterDescriptor(
+            description='Seconds between flushes to disk.', read_only=True)).value
+        base = self.get_namespace().rstrip('/')
+        namespaces = [base + ns if ns else base for ns in robot_namespaces(count, prefix)]
+        topics = learner_topics(namespaces)
+        self.writer = BagWriter(out, [(t, msgtype, OFFERED_QOS[kind])
+                                      for t, kind, msgtype in topics], storage)
+        for topic, kind, _ in topics:
+            qos = GOAL_RECORD_QOS if kind == 'goal' else learner_qos.INGEST_QOS
+            self.create_subscription(MSG_CLASSES[kind], topic,
+                                     lambda data, topic=topic: self.writer.write(
+                                         topic, time.time_ns(), data), qos, raw=True)
+        self.create_timer(period, self.writer.flush)
+        self.get_logger().info(f'recording {len(topics)} topics to {out} ({storage})')
+
+    def close(self) -> dict:
+        self.writer.close()
+        return dict(self.writer.counts)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    try:
+        node = RecorderNode()
+    except (ValueError, OSError) as exc:
+        print(f'bag_recorder: {exc}', file=sys.stderr)
+        rclpy.try_shutdown()
+        sys.exit(2)
+    except Exception as exc:  # rosbags WriterError: the bag exists
+        print(f'bag_recorder: {exc}', file=sys.stderr)
+        rclpy.try_shutdown()
+        sys.exit(2)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        counts = node.close()
+        print(f'bag_recorder: wrote {sum(counts.values())} messages', file=sys.stderr)
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

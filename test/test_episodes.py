@@ -1,0 +1,197 @@
+"""EpisodeAssembler: exact (s, a, s') by stamp whatever the order, duplicates and losses."""
+import numpy as np
+import pytest
+
+from dnce_ros.episodes import COUNTED, EpisodeAssembler
+
+S, A = 3, 2
+DT = 40_000_000  # 40 ms in ns
+
+
+def make_stream(lengths, seed=0, start=0):
+    """Events of consecutive episodes as sim_bridge sends them, and the expected episodes."""
+    rng = np.random.default_rng(seed)
+    events, expected = [], []
+    k = start
+    for steps in lengths:
+        states = rng.normal(size=(steps + 1, S))
+        actions = rng.uniform(-1, 1, size=(steps, A))
+        for t in range(steps + 1):
+            events.append(('obs', k * DT, states[t]))
+            if t < steps:
+                events.append(('act', k * DT, actions[t]))
+                k += 1
+        events.append(('end', k * DT, steps))
+        expected.append((states, actions))
+        k += 1  # the next episode starts one control step after the terminal observation
+    return events, expected
+
+
+def feed(assembler, events):
+    for kind, stamp, value in events:
+        if kind == 'obs':
+            assembler.observation(stamp, value)
+        elif kind == 'act':
+            assembler.action(stamp, value)
+        else:
+            assembler.episode_end(stamp, steps=value, success=False, reason='time_limit')
+
+
+def assert_episodes(got, expected):
+    assert len(got) == len(expected)
+    for episode, (states, actions) in zip(got, expected):
+        np.testing.assert_array_equal(episode.states, states)
+        np.testing.assert_array_equal(episode.actions, actions)
+
+
+def test_in_order_stream_gives_whole_episodes_as_soon_as_they_end():
+    events, expected = make_stream([5, 3, 7])
+    assembler = EpisodeAssembler(S, A)
+    feed(assembler, events[:12])  # obs, act x5, obs, end
+    assert len(assembler.pop_episodes()) == 1  # the first episode, without waiting for more
+    feed(assembler, events[12:])
+    episodes = assembler.pop_episodes()
+    assert_episodes(episodes, expected[1:])
+    assert assembler.transitions == 15 and assembler.announced_transitions == 15
+    assert assembler.report()['episodes'] == 3
+    assert not any(v for k, v in assembler.counts.items())
+
+
+def test_resent_observations_and_repeated_answers_do_not_change_episodes():
+    events, expected = make_stream([4, 4])
+    noisy = []
+    for event in events:
+        noisy.append(event)
+        if event[0] in ('obs', 'act', 'end'):
+            noisy.append(event)  # sim_bridge re-sends; policy_node answers the re-send again
+    assembler = EpisodeAssembler(S, A)
+    feed(assembler, noisy)
+    assert_episodes(assembler.pop_episodes(), expected)
+    assert assembler.counts['duplicate_observations'] == 10
+    assert assembler.counts['duplicate_actions'] == 8
+    assert assembler.counts['duplicate_ends'] == 2
+
+
+@pytest.mark.parametrize('seed', range(5))
+def test_any_order_with_duplicates_gives_the_same_episodes(seed):
+    events, expected = make_stream([6, 2, 9, 5], seed=seed)
+    rng = np.random.default_rng(seed)
+    shuffled = [events[i] for i in rng.permutation(len(events))]
+    shuffled += [shuffled[i] for i in rng.integers(0, len(shuffled), 10)]
+    assembler = EpisodeAssembler(S, A)
+    feed(assembler, shuffled)
+    assembler.flush()
+    episodes = sorted(assembler.pop_episodes(), key=lambda e: e.first_stamp)
+    assert_episodes(episodes, expected)
+    assert assembler.counts['lost_transitions'] == 0
+
+
+def test_action_with_an_unknown_stamp_is_counted_and_dropped():
+    events, expected = make_stream([5, 5])
+    events.insert(3, ('act', 123, np.ones(A)))             # between two observations
+    events.append(('act', 10_000 * DT, np.ones(A)))       # far in the future
+    assembler = EpisodeAssembler(S, A)
+    feed(assembler, events)
+    assembler.flush()
+    assert_episodes(assembler.pop_episodes(), expected)
+    assert assembler.counts['unmatched_actions'] == 2
+
+
+def test_conflicting_repeat_keeps_the_first_action_like_sim_bridge():
+    events, expected = make_stream([3])
+    first = next(i for i, e in enumerate(events) if e[0] == 'act')
+    events.insert(first + 1, ('act', events[first][1], np.full(A, 0.5)))
+    assembler = EpisodeAssembler(S, A)
+    feed(assembler, events)
+    assert_episodes(assembler.pop_episodes(), expected)
+    assert assembler.counts['conflicting_actions'] == 1
+
+
+def test_answer_to_the_terminal_observation_is_not_a_transition():
+    events, expected = make_stream([3, 3])
+    end = next(e for e in events if e[0] == 'end')
+    events.insert(events.index(end), ('act', end[1], np.zeros(A)))
+    assembler = EpisodeAssembler(S, A)
+    feed(assembler, events)
+    assert_episodes(assembler.pop_episodes(), expected)
+    assert assembler.counts['terminal_actions'] == 1
+
+
+def test_a_lost_action_splits_the_episode_into_exact_runs():
+    events, expected = make_stream([6, 4])
+    acts = [i for i, e in enumerate(events) if e[0] == 'act']
+    del events[acts[2]]  # a_2 of the first episode
+    assembler = EpisodeAssembler(S, A, patience=10)
+    feed(assembler, events)
+    assembler.flush()
+    episodes = assembler.pop_episodes()
+    states, actions = expected[0]
+    assert [e.steps for e in episodes] == [2, 3, 4]
+    np.testing.assert_array_equal(episodes[0].states, states[:3])
+    np.testing.assert_array_equal(episodes[1].states, states[3:])
+    np.testing.assert_array_equal(episodes[1].actions, actions[3:])
+    assert not episodes[0].complete and episodes[2].complete
+    assert assembler.counts['lost_transitions'] == 1
+    assert assembler.counts['split_episodes'] == 1
+
+
+def test_a_lost_observation_drops_its_episode_and_counts_it():
+    events, expected = make_stream([5, 5, 5])
+    second = [i for i, e in enumerate(events) if e[0] == 'obs'][8]  # inside episode 2
+    del events[second]
+    assembler = EpisodeAssembler(S, A, patience=3)
+    feed(assembler, events)
+    assembler.flush()
+    assert_episodes(assembler.pop_episodes(), [expected[0], expected[2]])
+    assert assembler.counts['lost_transitions'] == 5
+    assert assembler.counts['unmatched_actions'] == 1  # the action of the lost observation
+
+
+def test_a_stream_joined_mid_episode_drops_only_the_first_partial_episode():
+    events, expected = make_stream([8, 4])
+    assembler = EpisodeAssembler(S, A, patience=5)
+    feed(assembler, events[6:])
+    assembler.flush()
+    assert_episodes(assembler.pop_episodes(), expected[1:])
+    assert assembler.counts['joined_mid_episode'] == 8
+    assert assembler.counts['lost_transitions'] == 0
+
+
+def test_an_action_after_its_episode_was_given_up_is_counted_late():
+    events, expected = make_stream([4, 4, 4])
+    acts = [i for i, e in enumerate(events) if e[0] == 'act']
+    late = events.pop(acts[1])
+    assembler = EpisodeAssembler(S, A, patience=4)
+    feed(assembler, events)
+    feed(assembler, [late])
+    assert assembler.counts['late_actions'] == 1
+    assert assembler.counts['lost_transitions'] == 1
+
+
+def test_bad_sizes_and_values_are_counted():
+    events, expected = make_stream([3])
+    assembler = EpisodeAssembler(S, A)
+    assembler.observation(1, np.zeros(S + 1))
+    assembler.observation(2, [np.nan] * S)
+    assembler.action(3, np.zeros(A + 2))
+    feed(assembler, events)
+    assert_episodes(assembler.pop_episodes(), expected)
+    assert assembler.counts['bad_observations'] == 2 and assembler.counts['bad_actions'] == 1
+
+
+def test_observations_without_any_end_are_bounded():
+    assembler = EpisodeAssembler(S, A, max_buffer=50)
+    for k in range(120):
+        assembler.observation(k, np.zeros(S))
+        assembler.action(k, np.zeros(A))
+    assert assembler.counts['overflow_observations'] == 70
+    assert assembler.seen_transitions == 50
+    assembler.flush()
+    assert assembler.counts['unfinished_observations'] == 50
+
+
+def test_every_counted_reason_is_documented():
+    events, _ = make_stream([3])
+    assembler = EpisodeAssembler(S, A)
+    feed(assembler, events + events)
+    assert set(assembler.counts) <= set(COUNTED)
