@@ -113,7 +113,7 @@ def _bench(args) -> int:
         return 0
     if args.what == 'update':
         from training.bench_update import run_update_bench
-        print(json.dumps(run_update_bench(seconds=args.seconds, rounds=args.bench_rounds,
+        print(json.dumps(run_update_bench(seconds=args.update_seconds, rounds=args.bench_rounds,
                                           device=args.device, threads=args.threads)))
         return 0
     if args.what == 'latency':
@@ -180,7 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--rounds', type=int, default=2000, help='latency: round trips')
     p.add_argument('--steps', type=int, default=600, help='env: steps per task and side')
     p.add_argument('--threads', type=int, default=None, help='update: torch intra-op threads')
-    p.add_argument('--seconds', type=float, default=1.0, help='update: seconds per entry')
+    p.add_argument('--update-seconds', type=float, default=1.0,
+                   help='update: seconds per entry and round')
     p.add_argument('--bench-rounds', type=int, default=3, help='update: interleaved rounds')
     p.add_argument('--device', default=None, help="update: 'cpu' or 'cuda' (default: auto)")
     p.add_argument('--tasks', nargs='+', default=None, metavar='TASK',
