@@ -15,7 +15,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from dnce_ros.learn import read_json, start_learner, start_robots, wait_for_actor
+from dnce_ros.learn import (read_json, start_learner, start_robots, stop_children_on_sigterm,
+                            wait_for_actor)
 from dnce_ros.processes import ProcessGroup, ros_environment, wait_until
 
 ENDED = re.compile(r'episode \d+ ended: \w+ after (\d+) steps')
@@ -37,7 +38,7 @@ def _produced(log_dir: Path, robots: int) -> int:
 def measure(task: str, robots: int, seconds: float, config: str, bag: Path, root: Path,
             env: dict) -> dict:
     out, log_dir = root / f'learner_{robots}', root / f'logs_{robots}'
-    with ProcessGroup() as group:
+    with stop_children_on_sigterm(), ProcessGroup() as group:
         learner = start_learner(group, out, env, log_dir, task=task, robots=max(robots, 1),
                                 config=config, bags=f'[{bag}]', rate_limit=False, eval_every=0,
                                 checkpoint_every=10**9, actor_every=500, save_replay=False,

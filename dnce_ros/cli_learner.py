@@ -1,6 +1,8 @@
 """
-The learner's pieces of the ``dnce`` command: ``train --bag``, ``learn``, ``record``, ``bench
-ingest``. ``cli.py`` wires them in; everything they need is imported only when they run.
+The learner's pieces of the ``dnce`` command.
+
+``train --bag``, ``learn``, ``record`` and ``bench ingest``: ``cli.py`` wires them in, and
+everything they need is imported only when they run.
 """
 from __future__ import annotations
 

@@ -108,7 +108,7 @@ class EpisodeAssembler:
         return array
 
     def _recent_kind(self, stamp: int) -> str | None:
-        """What ``stamp`` was in a recently assembled episode: 'terminal', 'answered', 'open'."""
+        """Say what ``stamp`` was in a recent episode: 'terminal', 'answered' or 'open'."""
         for stamps, terminal, answered in self._recent:
             if stamp in stamps:
                 return ('terminal' if stamp == terminal else

@@ -10,12 +10,26 @@ read from its ``status.json`` and ``progress.csv``.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import signal
 import time
 from pathlib import Path
 
 from dnce_ros.processes import ProcessGroup, ros_environment, wait_until
+
+
+@contextlib.contextmanager
+def stop_children_on_sigterm():
+    """Turn SIGTERM into SystemExit, so the ProcessGroup stops its children before we go."""
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def read_json(path: Path) -> dict | None:
@@ -79,7 +93,7 @@ def run_learning(task: str = 'fetch_reach', robots: int = 4, steps: int = 20_000
     env = ros_environment()
     env.setdefault('OMP_NUM_THREADS', '1')
     started = time.perf_counter()
-    with ProcessGroup() as group:
+    with stop_children_on_sigterm(), ProcessGroup() as group:
         learner = start_learner(
             group, out_dir, env, log_dir, task=task, robots=robots, config=config, seed=seed,
             total_env_steps=steps, exit_when_done=True, resume=False, eval_every=eval_every,

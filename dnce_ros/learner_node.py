@@ -123,9 +123,10 @@ class LearnerNode(Node):
         self.max_lead = p('max_lead', 200, _describe(
             'Transitions the robots may run ahead of the updates before they are paused.')
             ).value
-        self.patience = p('patience', 200, _describe(
-            'Later observations after which an incomplete episode is assembled with what it '
-            'has.')).value
+        self.patience = p('patience', 2000, _describe(
+            'Later observations of the same robot after which an incomplete episode is '
+            'assembled with what it has (DDS repairs a lost sample after its heartbeat, '
+            'seconds later, and holds back the rest of that topic meanwhile).')).value
         status_period = p('status_period', 1.0, _describe('Seconds between status reports.')
                           ).value
         overrides = {key: p(key, kind, _describe(f'Overrides {key} of the config file.')).value
@@ -172,6 +173,7 @@ class LearnerNode(Node):
         self.last_eval: dict = {}
         self.collect = True
         self._collect_sent: bool | None = None
+        self.finished_wall = 0.0
         self.done = False
         self.failure: BaseException | None = None
         self._stop = threading.Event()
@@ -218,16 +220,21 @@ class LearnerNode(Node):
             for robot in self.robots:
                 robot.collect_pub.publish(Bool(data=collect))
 
+    def lead(self) -> float:
+        """Complete transitions (ingested or queued) not yet paid for by updates."""
+        complete = self.core.env_steps + (self.live_emitted - self.live_ingested)
+        ratio = self.config.updates_per_env_step
+        return complete - self.config.min_replay - self.core.updates / ratio
+
     def _want_collect(self) -> bool:
         complete = self.core.env_steps + (self.live_emitted - self.live_ingested)
         if self.total_env_steps and complete >= self.total_env_steps:
             return False
-        ratio = self.config.updates_per_env_step
-        if not self.rate_limit or ratio <= 0:
+        if not self.rate_limit or self.config.updates_per_env_step <= 0:
             return True
-        allowed = self.config.min_replay + self.core.updates / ratio + self.max_lead
-        # Hysteresis: resume once half the lead has been caught up.
-        return self.collected() < (allowed if self.collect else allowed - self.max_lead / 2)
+        # Only complete episodes count, so paused robots (mid-episode) can never hold the
+        # learner up; hysteresis: resume once half the lead has been caught up.
+        return self.lead() <= (self.max_lead if self.collect else self.max_lead / 2)
 
     def status(self) -> dict:
         core = self.core
@@ -241,7 +248,9 @@ class LearnerNode(Node):
                 'collect': self.collect, 'done': self.done, 'actor': self.actor_path,
                 'actor_updates': self.actor_updates,
                 'checkpoint_updates': self.checkpoint_updates,
-                'wall_s': round(core.wall_s(), 2), 'last_eval': self.last_eval,
+                'wall_s': round(self.finished_wall if self.done else core.wall_s(), 2),
+                'last_eval': self.last_eval,
+                'lead': round(self.lead(), 1),
                 'lost_transitions': lost, 'announced_transitions': announced,
                 'resumed_from': core.resumed_from, 'bags': self.bag_reports, 'robots': robots,
                 'time': time.time()}
@@ -325,6 +334,7 @@ class LearnerNode(Node):
                       and self.core.env_steps >= self.total_env_steps
                       and self.episodes.empty()):
                     self._finish()
+                    return
             if not self.done:
                 self._announce()
                 self._checkpoint()
@@ -339,10 +349,11 @@ class LearnerNode(Node):
                                f'updates: success {row["eval_success"]:.2f}')
 
     def _finish(self) -> None:
-        if self.config.eval_every > 0 and self.last_eval.get('env_steps') != self.core.env_steps:
+        if self.config.eval_every > 0 and self.last_eval.get('updates') != self.core.updates:
             self._evaluate()
         self._announce()
         self._checkpoint()
+        self.finished_wall = self.core.wall_s()
         self.done = True
         self.get_logger().info(f'done: {self.core.env_steps} env steps, {self.core.updates} '
                                f'updates')
@@ -373,6 +384,8 @@ def main(args=None):
         code = 1
     finally:
         node.stop()
+        for robot in node.robots:
+            robot.assembler.flush()  # count what the stop leaves unfinished
         try:
             node.publish_status()
         except Exception:  # noqa: BLE001 - the context may be gone after a signal

@@ -102,7 +102,7 @@ class LearnerCore:
 
     @property
     def target_updates(self) -> int:
-        """Updates owed so far: ``updates_per_env_step`` per transition beyond min_replay."""
+        """Return the updates owed: ``updates_per_env_step`` per transition beyond min_replay."""
         if self.replay.num_transitions < self.config.min_replay:
             return 0
         beyond = self.counters['env_steps'] - self.config.min_replay

@@ -33,8 +33,10 @@ def _reliable(depth: int, latched: bool = False) -> QoSProfile:
                                   else DurabilityPolicy.VOLATILE))
 
 
-# Lockstep control must not lose a message: reliable, a short queue.
-CONTROL_QOS = _reliable(10)
+# Lockstep control must not lose a message: reliable. The depth is the writer's history: a
+# reliable reader that falls further behind than this (a busy learner or recorder on a loaded
+# machine) misses samples, so it is deep; the lockstep itself never queues more than one.
+CONTROL_QOS = _reliable(1000)
 # Goals are latched: a node that starts late still receives the current goal.
 GOAL_QOS = _reliable(1, latched=True)
 STATE_QOS = _reliable(10)

@@ -1,4 +1,5 @@
-"""sim_bridge and policy_node as separate processes over real DDS (loopback only).
+"""
+sim_bridge and policy_node as separate processes over real DDS (loopback only).
 
 The test process is itself a separate ROS participant: it sends goals, observations and bad
 messages, and reads the nodes' output.

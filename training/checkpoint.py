@@ -89,7 +89,8 @@ def load_into(tensors: dict[str, torch.Tensor], modules: dict[str, torch.nn.Modu
 
 
 def export_weights(src: str | Path, dst: str | Path) -> None:
-    """Copy a checkpoint without its optimizer state: the networks and metadata only.
+    """
+    Copy a checkpoint without its optimizer state: the networks and metadata only.
 
     This is what ships inside the package: a third of the size, and all that inference or
     a warm start needs.
