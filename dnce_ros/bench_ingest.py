@@ -36,15 +36,15 @@ def _produced(log_dir: Path, robots: int) -> int:
 
 
 def measure(task: str, robots: int, seconds: float, config: str, bag: Path, root: Path,
-            env: dict) -> dict:
+            env: dict, **learner_params) -> dict:
     out, log_dir = root / f'learner_{robots}', root / f'logs_{robots}'
     with stop_children_on_sigterm(), ProcessGroup() as group:
         learner = start_learner(group, out, env, log_dir, task=task, robots=max(robots, 1),
-                                config=config, bags=f'[{bag}]', rate_limit=False, eval_every=0,
+                                config=config, bags=f'[{bag}]', eval_every=0,
                                 checkpoint_every=10**9, actor_every=500, save_replay=False,
-                                min_replay=1000)
+                                **{'rate_limit': False, 'min_replay': 1000, **learner_params})
         actor = wait_for_actor(out, group, timeout=180.0)
-        start_robots(group, task, robots, actor, 0, env, log_dir)
+        start_robots(group, task, robots, actor, 0, env, log_dir, out)
         wait_until(lambda: all(r.get('episodes', 0) >= 1
                                for r in _status(out).get('robots', {}).values()) or not robots,
                    120.0, group=group, what='every robot to finish an episode')
@@ -62,8 +62,8 @@ def measure(task: str, robots: int, seconds: float, config: str, bag: Path, root
             if child.name.startswith('sim_bridge'):
                 child.stop()
         time.sleep(2.0)
+        learner.stop(timeout=30.0)  # SIGINT: it flushes its assemblers into the last status
         final = _status(out)
-        learner.stop(timeout=20.0)
     dt = max(last['time'] - first['time'], 1e-9)
     ingested = final.get('live_transitions', 0)
     joined = sum(r.get('joined_mid_episode', 0) for r in final.get('robots', {}).values())

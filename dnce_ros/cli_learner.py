@@ -193,7 +193,7 @@ def _record(args) -> int:
 
 # -- dnce bench ingest ----------------------------------------------------------------------
 def add_bench_args(p) -> None:
-    p.add_argument('--robots', type=int, nargs='+', default=[1, 2, 4],
+    p.add_argument('--robots', type=int, nargs='+', default=[0, 1, 2, 4],
                    help='ingest: numbers of robots, side by side (0 = updates alone)')
     p.add_argument('--seconds', type=float, default=20.0, help='ingest: measuring window')
     p.add_argument('--config', default='', help='ingest: learner hyper-parameters')

@@ -43,7 +43,8 @@ COUNTED = {
     'orphan_observations': 'observations before an episode that belong to no announced episode',
     'overflow_observations': 'observations dropped because no episode_end came for too long',
     'unfinished_observations': 'observations of an episode still running at flush',
-    'joined_mid_episode': 'transitions of a first episode that began before the stream did',
+    'joined_mid_episode': 'transitions sent before the stream was joined (a first episode '
+                          'begun earlier, actions sent before DDS matched their publisher)',
     'lost_transitions': 'announced transitions that could not be assembled exactly',
     'split_episodes': 'episodes cut into exact runs because transitions were missing',
     'mislabelled_observations': "observations whose labels are not the task's (dropped)",
@@ -80,10 +81,10 @@ class _End:
 class EpisodeAssembler:
     """Pairs (s, a, s') exactly by stamp and emits whole episodes of one robot."""
 
-    def __init__(self, state_dim: int, action_dim: int, source: str = '', patience: int = 200,
-                 max_buffer: int = 100_000, history: int = 8):
+    def __init__(self, state_dim: int, action_dim: int, source: str = '', patience: int = 2000,
+                 max_buffer: int = 100_000, history: int = 8, reorder: int = 50):
         self.state_dim, self.action_dim, self.source = state_dim, action_dim, source
-        self.patience, self.max_buffer = patience, max_buffer
+        self.patience, self.max_buffer, self.reorder = patience, max_buffer, reorder
         self.counts: collections.Counter = collections.Counter()
         self.episodes = 0
         self.transitions = 0            # emitted
@@ -98,6 +99,11 @@ class EpisodeAssembler:
         self._recent: collections.deque = collections.deque(maxlen=history)
         self._ready: list[Episode] = []
         self._paired_pending = 0  # actions waiting in _actions that match an observation
+        self.lost_examples: collections.deque = collections.deque(maxlen=10)  # stamps, for logs
+        # Stamp of the first action that ever arrived: actions before it were sent before this
+        # stream was matched with their publisher (DDS discovery), which is joining late, not
+        # losing them.
+        self._first_action: int | None = None
 
     # -- input ----------------------------------------------------------------------------
     def _vector(self, values, size: int, what: str) -> np.ndarray | None:
@@ -152,6 +158,8 @@ class EpisodeAssembler:
             return
         self._actions[stamp] = action
         bisect.insort(self._action_stamps, stamp)
+        if self._first_action is None or stamp < self._first_action:
+            self._first_action = stamp
         if stamp in self._obs:
             self._paired_pending += 1
         self._settle()
@@ -213,23 +221,40 @@ class EpisodeAssembler:
                                                                       self._closed_until)
         return self._obs_stamps[lo:bisect.bisect_right(self._obs_stamps, end_stamp)]
 
-    def _complete(self, end: _End) -> bool:
+    def _can_assemble(self, end: _End) -> bool:
+        """
+        Say whether the episode ending at ``end`` can be assembled now.
+
+        Yes when it is complete; or when what it misses is given up: an observation once
+        ``reorder`` later observations have come, an action once ``reorder`` actions with later
+        stamps have (a topic's messages come in order from one publisher, so a message that
+        many behind will not come; a little reordering is still waited for); or, whatever is
+        missing, once ``patience`` later observations have come.
+        """
         window = self._window(end.stamp)
-        if not window or window[-1] != end.stamp:
-            return False
+        later_obs = len(self._obs_stamps) - bisect.bisect_right(self._obs_stamps, end.stamp)
+        if later_obs >= self.patience:
+            return True
         # More observations than announced may mean that an earlier episode_end is still on
-        # its way: wait for it (or for ``patience``) rather than orphan them now.
-        if end.steps is not None and len(window) != end.steps + 1:
-            return False
-        return all(stamp in self._actions for stamp in window[:-1])
+        # its way: wait for it rather than orphan them now.
+        if (not window or window[-1] != end.stamp
+                or (end.steps is not None and len(window) != end.steps + 1)):
+            return later_obs >= self.reorder
+        missing = [stamp for stamp in window[:-1] if stamp not in self._actions]
+        if not missing:
+            return True
+        later_actions = (len(self._action_stamps)
+                         - bisect.bisect_right(self._action_stamps, missing[-1]))
+        return later_actions >= self.reorder
 
     def _settle(self) -> None:
-        while self._ends:
-            end = self._ends[0]
-            later = len(self._obs_stamps) - bisect.bisect_right(self._obs_stamps, end.stamp)
-            if not (self._complete(end) or later >= self.patience):
-                return
+        while self._ends and self._can_assemble(self._ends[0]):
             self._finalize(self._ends.pop(0))
+
+    @property
+    def waiting_transitions(self) -> int:
+        """Transitions of episodes that have ended but are not assembled yet."""
+        return sum(end.steps or 0 for end in self._ends)
 
     def _take_actions_up_to(self, stamp: int) -> dict[int, np.ndarray]:
         cut = bisect.bisect_right(self._action_stamps, stamp)
@@ -282,9 +307,16 @@ class EpisodeAssembler:
                 runs.append(current)
                 current = [stamp]
         runs.append(current)
-        missing = sum(1 for s in window[:-1] if s not in actions)
+        missing = [s for s in window[:-1] if s not in actions]
+        joined = [s for s in missing if self._first_action is None or s < self._first_action]
+        lost = len(missing) - len(joined)
+        self.lost_examples.extend(s for s in missing if s not in joined)
+        if joined:
+            self.counts['joined_mid_episode'] += len(joined)
+            self.announced_transitions -= len(joined)
+        if lost:
+            self.counts['lost_transitions'] += lost
         if missing:
-            self.counts['lost_transitions'] += missing
             self.counts['split_episodes'] += 1
         for run in runs:
             if len(run) < 2:

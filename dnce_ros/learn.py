@@ -61,15 +61,29 @@ def start_learner(group: ProcessGroup, out_dir: Path, env: dict, log_dir, **para
 
 
 def start_robots(group: ProcessGroup, task: str, robots: int, actor: str, seed: int, env: dict,
-                 log_dir, training: bool = True) -> None:
+                 log_dir, learner_dir: Path | None = None, training: bool = True) -> None:
+    """
+    Start the policy nodes, then (once the learner sees them) the sims.
+
+    Nothing moves before a sim publishes, and DDS delivers nothing that was sent before a
+    publisher and a subscriber matched; so with ``learner_dir`` we wait until the learner's
+    status shows each robot's policy_node as a publisher of ``action`` before any sim starts.
+    """
     for i in range(robots):
-        ns = f'/robot_{i}'
-        group.start('sim_bridge', {'task': task, 'seed': seed * 100_003 + i * 10_007,
-                                   'auto_reset': True, 'sample_goals': True},
-                    namespace=ns, env=env, log_dir=log_dir)
         group.start('policy_node', {'task': task, 'checkpoint': actor, 'training': training,
                                     'seed': seed * 1000 + i},
-                    namespace=ns, env=env, log_dir=log_dir)
+                    namespace=f'/robot_{i}', env=env, log_dir=log_dir)
+    if learner_dir is not None and robots:
+        def matched():
+            status = read_json(Path(learner_dir) / 'status.json') or {}
+            found = status.get('robots', {})
+            return all(found.get(f'/robot_{i}', {}).get('publishers', {}).get('action', 0) >= 1
+                       for i in range(robots))
+        wait_until(matched, 120.0, group=group, what='the learner to discover the policy nodes')
+    for i in range(robots):
+        group.start('sim_bridge', {'task': task, 'seed': seed * 100_003 + i * 10_007,
+                                   'auto_reset': True, 'sample_goals': True},
+                    namespace=f'/robot_{i}', env=env, log_dir=log_dir)
 
 
 def wait_for_actor(out_dir: Path, group: ProcessGroup, timeout: float = 120.0) -> str:
@@ -103,7 +117,7 @@ def run_learning(task: str = 'fetch_reach', robots: int = 4, steps: int = 20_000
             group.start('bag_recorder', {'out': str(Path(record).resolve()),
                                          'storage': storage, 'robots': robots},
                         env=env, log_dir=log_dir)
-        start_robots(group, task, robots, actor, seed, env, log_dir)
+        start_robots(group, task, robots, actor, seed, env, log_dir, out_dir)
         robots_started = time.perf_counter()
         deadline = started + timeout
         status: dict = {}

@@ -69,15 +69,16 @@ class Robot:
             return f'{prefix}/{topic}' if prefix else topic
         spec = node.spec
         self.assembler = EpisodeAssembler(spec.state_dim, spec.action_dim, self.namespace,
-                                          patience=node.patience)
+                                          patience=node.patience, reorder=node.reorder)
         self.update_pub = node.create_publisher(String, name('policy_update'),
                                                 learner_qos.UPDATE_QOS)
         self.collect_pub = node.create_publisher(Bool, name('collect'), learner_qos.UPDATE_QOS)
-        for kind, msg_type in (('observation', JointState), ('action', JointState),
-                               ('episode_end', DiagnosticArray)):
-            node.create_subscription(msg_type, name(kind),
-                                     lambda msg, kind=kind: node.on_message(self, kind, msg),
-                                     learner_qos.INGEST_QOS)
+        self.subscriptions = {
+            kind: node.create_subscription(msg_type, name(kind),
+                                           lambda msg, kind=kind: node.on_message(self, kind, msg),
+                                           learner_qos.INGEST_QOS)
+            for kind, msg_type in (('observation', JointState), ('action', JointState),
+                                   ('episode_end', DiagnosticArray))}
         node.create_subscription(PoseStamped, name('goal'), self.on_goal, messages.GOAL_QOS)
         self.goals = 0
 
@@ -123,10 +124,13 @@ class LearnerNode(Node):
         self.max_lead = p('max_lead', 200, _describe(
             'Transitions the robots may run ahead of the updates before they are paused.')
             ).value
+        self.reorder = p('reorder', 50, _describe(
+            'A missing action (observation) is given up once this many actions (observations) '
+            'with later stamps have come; each topic arrives in order from its publisher.')
+            ).value
         self.patience = p('patience', 2000, _describe(
-            'Later observations of the same robot after which an incomplete episode is '
-            'assembled with what it has (DDS repairs a lost sample after its heartbeat, '
-            'seconds later, and holds back the rest of that topic meanwhile).')).value
+            'Later observations after which an incomplete episode is assembled with what it '
+            'has, whatever is missing.')).value
         status_period = p('status_period', 1.0, _describe('Seconds between status reports.')
                           ).value
         overrides = {key: p(key, kind, _describe(f'Overrides {key} of the config file.')).value
@@ -220,15 +224,19 @@ class LearnerNode(Node):
             for robot in self.robots:
                 robot.collect_pub.publish(Bool(data=collect))
 
+    def complete_transitions(self) -> int:
+        """Transitions of ended episodes: ingested, queued, or still being assembled."""
+        return (self.core.env_steps + (self.live_emitted - self.live_ingested)
+                + sum(r.assembler.waiting_transitions for r in self.robots))
+
     def lead(self) -> float:
-        """Complete transitions (ingested or queued) not yet paid for by updates."""
-        complete = self.core.env_steps + (self.live_emitted - self.live_ingested)
+        """Transitions of ended episodes not yet paid for by updates."""
         ratio = self.config.updates_per_env_step
-        return complete - self.config.min_replay - self.core.updates / ratio
+        return (self.complete_transitions() - self.config.min_replay
+                - self.core.updates / max(ratio, 1e-9))
 
     def _want_collect(self) -> bool:
-        complete = self.core.env_steps + (self.live_emitted - self.live_ingested)
-        if self.total_env_steps and complete >= self.total_env_steps:
+        if self.total_env_steps and self.complete_transitions() >= self.total_env_steps:
             return False
         if not self.rate_limit or self.config.updates_per_env_step <= 0:
             return True
@@ -238,7 +246,11 @@ class LearnerNode(Node):
 
     def status(self) -> dict:
         core = self.core
-        robots = {r.namespace: {**r.assembler.report(), 'goals': r.goals} for r in self.robots}
+        robots = {r.namespace: {**r.assembler.report(), 'goals': r.goals,
+                                'lost_examples': list(r.assembler.lost_examples),
+                                'publishers': {k: sub.get_publisher_count()
+                                               for k, sub in r.subscriptions.items()}}
+                  for r in self.robots}
         lost = sum(r.get('lost_transitions', 0) for r in robots.values())
         announced = sum(r['announced_transitions'] for r in robots.values())
         return {'env_steps': core.env_steps, 'episodes': core.counters['episodes'],

@@ -27,9 +27,8 @@ from training import checkpoint
 from training.agent import Agent, pick_device
 from training.config import TrainConfig
 from training.replay import EpisodeReplay
+from training.trainer import CSV_FIELDS  # the columns of dnce train's progress.csv
 
-CSV_FIELDS = ('env_steps', 'updates', 'wall_s', 'eval_success', 'eval_steps_to_goal',
-              'eval_final_distance', 'critic_loss', 'actor_loss', 'critic_accuracy', 'entropy')
 CHECKPOINT = 'checkpoint.safetensors'
 ACTOR = 'actor.safetensors'
 REPLAY = 'replay.npz'
@@ -158,10 +157,17 @@ class LearnerCore:
                 os.fsync(f.fileno())
             os.replace(tmp, self.out_dir / REPLAY)
         path = self.out_dir / CHECKPOINT
-        modules = {'actor': self.agent.actor, 'critic': self.agent.critic}
-        optimizers = {'actor': self.agent.actor_optimizer, 'critic': self.agent.critic_optimizer}
-        checkpoint.save(path, modules, optimizers, meta)
+        checkpoint.save(path, self._modules(), self._optimizers(), meta)
         return path
+
+    def _modules(self) -> dict:
+        extra = getattr(self.agent, 'extra_modules', dict)()
+        return {'actor': self.agent.actor, 'critic': self.agent.critic, **extra}
+
+    def _optimizers(self) -> dict:
+        extra = getattr(self.agent, 'extra_optimizers', dict)()
+        return {'actor': self.agent.actor_optimizer, 'critic': self.agent.critic_optimizer,
+                **extra}
 
     def _resume(self) -> None:
         path = self.out_dir / CHECKPOINT
@@ -169,9 +175,7 @@ class LearnerCore:
         if meta.get('task') not in (None, self.spec.name):
             raise checkpoint.CheckpointError(
                 f'{path} was trained on task {meta["task"]!r}, not {self.spec.name!r}')
-        checkpoint.load_into(tensors, {'actor': self.agent.actor, 'critic': self.agent.critic},
-                             {'actor': self.agent.actor_optimizer,
-                              'critic': self.agent.critic_optimizer})
+        checkpoint.load_into(tensors, self._modules(), self._optimizers())
         self.counters.update(meta.get('counters', {}))
         if 'rng' in meta:
             self.rng.bit_generator.state = meta['rng']

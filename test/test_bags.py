@@ -5,6 +5,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -50,19 +51,25 @@ def test_live_recording_round_trips_in_mcap_and_sqlite3(tmp_path):
         with ProcessGroup() as group:
             recorders = [group.start('bag_recorder', {'out': str(tmp_path / storage),
                                                       'storage': storage}, env=env,
-                                     log_dir=tmp_path / 'logs')
+                                     log_dir=tmp_path / f'logs_{storage}',
+                                     extra_args=['-r', f'__node:=recorder_{storage}'])
                          for storage in bags.STORAGES]
             counter = EndCounter()
             wait_until(lambda: counter.count_publishers('episode_end') == 0
                        and counter.count_subscribers('episode_end') >= 3, 60.0,
                        lambda s: rclpy.spin_once(counter, timeout_sec=s), group, 'recorders')
-            sim = group.start('sim_bridge', {'auto_reset': True, 'sample_goals': True,
-                                             'max_episode_steps': 20, 'seed': 3}, env=env,
-                              log_dir=tmp_path / 'logs')
+            # Nothing moves before the sim publishes, and DDS delivers nothing sent before a
+            # publisher matched a subscriber: start the policy first, give discovery time.
             policy = group.start('policy_node', {'training': True}, env=env,
                                  log_dir=tmp_path / 'logs')
-            wait_until(lambda: len(counter.ends) >= 8, 120.0,
-                       lambda s: rclpy.spin_once(counter, timeout_sec=s), group, '8 episodes')
+            wait_until(lambda: counter.count_publishers('action') >= 1, 60.0,
+                       lambda s: rclpy.spin_once(counter, timeout_sec=s), group, 'policy_node')
+            time.sleep(3.0)
+            sim = group.start('sim_bridge', {'auto_reset': True, 'sample_goals': True,
+                                             'max_episode_steps': 20, 'end_on_success': False,
+                                             'seed': 3}, env=env, log_dir=tmp_path / 'logs')
+            wait_until(lambda: len(counter.ends) >= 30, 120.0,
+                       lambda s: rclpy.spin_once(counter, timeout_sec=s), group, '30 episodes')
             policy.stop()
             sim.stop()
             for recorder in recorders:
@@ -82,13 +89,17 @@ def test_live_recording_round_trips_in_mcap_and_sqlite3(tmp_path):
         assert topics['/observation']['type_description_hash'].startswith('RIHS01_')
         assert 'transient_local' in str(topics['/goal']['offered_qos_profiles']).lower()
         read[storage] = bags.episodes_from_bags([tmp_path / storage], SPEC)
-    (mcap_eps, mcap_rep, mcap_asm), (sql_eps, sql_rep, _) = read['mcap'], read['sqlite3']
-    assert len(mcap_eps) >= 7 and mcap_rep[0].dropped == 0 and sql_rep[0].dropped == 0
-    assert mcap_asm[0].get('lost_transitions', 0) == 0
+    (mcap_eps, mcap_rep, mcap_asm), (sql_eps, sql_rep, sql_asm) = read['mcap'], read['sqlite3']
+    assert mcap_rep[0].dropped == 0 and sql_rep[0].dropped == 0
+    # A recorder may join a little late (DDS discovery), never lose what follows.
+    assert mcap_asm[0].get('lost_transitions', 0) == 0 == sql_asm[0].get('lost_transitions', 0)
+    assert len(mcap_eps) >= 20 and len(sql_eps) >= 20
     # Both recorders saw the same messages: the same episodes, exactly.
-    by_stamp = {e.first_stamp: e for e in sql_eps}
-    for episode in mcap_eps:
-        twin = by_stamp[episode.first_stamp]
+    by_stamp = {e.end_stamp: e for e in sql_eps if e.complete}
+    common = [e for e in mcap_eps if e.complete and e.end_stamp in by_stamp]
+    assert len(common) >= 18
+    for episode in common:
+        twin = by_stamp[episode.end_stamp]
         np.testing.assert_array_equal(episode.states, twin.states)
         np.testing.assert_array_equal(episode.actions, twin.actions)
     proc = _train([tmp_path / 'mcap', tmp_path / 'sqlite3'], tmp_path / 'run', '--updates', '5')
@@ -98,7 +109,7 @@ def test_live_recording_round_trips_in_mcap_and_sqlite3(tmp_path):
 
 
 def _independent_bag(path, storage):
-    """A bag the way another program might write it: rosbags only, no labels, extra topics."""
+    """Write a bag the way another program might: rosbags only, no labels, extra topics."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys.stores.ros2_jazzy import (builtin_interfaces__msg__Time as Time,
                                                    diagnostic_msgs__msg__DiagnosticArray as DA,

@@ -195,3 +195,67 @@ def test_every_counted_reason_is_documented():
     assembler = EpisodeAssembler(S, A)
     feed(assembler, events + events)
     assert set(assembler.counts) <= set(COUNTED)
+
+
+def test_actions_sent_before_the_stream_was_matched_count_as_joined_not_lost():
+    events, expected = make_stream([6, 4])
+    first_actions = [i for i, e in enumerate(events) if e[0] == 'act'][:3]
+    for i in reversed(first_actions):  # a_0..a_2 went out before DDS matched the publisher
+        del events[i]
+    assembler = EpisodeAssembler(S, A)
+    feed(assembler, events)
+    assembler.flush()
+    episodes = assembler.pop_episodes()
+    assert [e.steps for e in episodes] == [3, 4]
+    np.testing.assert_array_equal(episodes[0].actions, expected[0][1][3:])
+    assert assembler.counts['joined_mid_episode'] == 3
+    assert assembler.counts['lost_transitions'] == 0
+    assert assembler.announced_transitions == 7
+
+
+def interleave(events, seed):
+    """Merge the per-topic streams in a random interleaving; each topic keeps its order."""
+    rng = np.random.default_rng(seed)
+    streams = {kind: [e for e in events if e[0] == kind] for kind in ('obs', 'act', 'end')}
+    out = []
+    while any(streams.values()):
+        kinds = [k for k, v in streams.items() if v]
+        out.append(streams[kinds[rng.integers(len(kinds))]].pop(0))
+    return out
+
+
+@pytest.mark.parametrize('seed', range(3))
+def test_topics_interleaved_in_any_way_give_exact_episodes_without_waiting(seed):
+    events, expected = make_stream([30, 12, 40, 25, 50], seed=seed)
+    assembler = EpisodeAssembler(S, A)
+    feed(assembler, interleave(events, seed))
+    episodes = assembler.pop_episodes()  # no flush: assembled as the stream went
+    assert_episodes(episodes, expected[:len(episodes)])
+    assert len(episodes) >= 4 and not assembler.counts['lost_transitions']
+
+
+def test_a_lost_action_is_given_up_once_later_actions_come_not_after_patience():
+    events, expected = make_stream([40] * 5)
+    acts = [i for i, e in enumerate(events) if e[0] == 'act']
+    del events[acts[10]]
+    assembler = EpisodeAssembler(S, A, patience=10**6, reorder=50)
+    feed(assembler, events)
+    episodes = assembler.pop_episodes()
+    assert assembler.counts['lost_transitions'] == 1
+    # Episode 1 was cut in two runs once 50 later actions had come (during episode 2), and the
+    # episodes behind it did not wait.
+    assert [e.steps for e in episodes][:3] == [10, 29, 40] and len(episodes) >= 5
+    assert assembler.waiting_transitions <= 40
+
+
+def test_a_late_joined_first_episode_does_not_hold_up_the_ones_behind_it():
+    events, expected = make_stream([40] * 4)
+    acts = [i for i, e in enumerate(events) if e[0] == 'act']
+    for i in reversed(acts[:25]):  # sent before the learner matched the policy
+        del events[i]
+    assembler = EpisodeAssembler(S, A, patience=10**6)
+    feed(assembler, events)
+    episodes = assembler.pop_episodes()
+    assert [e.steps for e in episodes][:2] == [15, 40] and len(episodes) >= 3
+    assert assembler.counts['joined_mid_episode'] == 25
+    assert not assembler.counts['lost_transitions']

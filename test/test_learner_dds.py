@@ -1,4 +1,5 @@
-"""learner_node, policy_node updates and the whole loop, as processes over DDS (loopback).
+"""
+learner_node, policy_node updates and the whole loop, as processes over DDS (loopback).
 
 The test process is a ROS participant of its own where it needs one (a probe that publishes
 and listens); the learner is watched through its status.json and the files it writes.

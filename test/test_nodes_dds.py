@@ -76,11 +76,18 @@ class Probe(Node):
         rclpy.spin_once(self, timeout_sec=seconds)
 
     def ask(self, state, seconds, group):
+        # Re-send (same stamp) until answered, as sim_bridge does: the first copy can beat
+        # the latched goal or discovery to the policy and go unanswered.
         stamp = messages.time_from_seconds(seconds)
-        self.obs_pub.publish(messages.vector_message(state, SPEC.state_labels, stamp))
         key = messages.stamp_key(stamp)
-        wait_until(lambda: key in self.actions, 10.0, self.spin, group, 'an action')
-        return self.actions[key]
+        for _ in range(50):
+            self.obs_pub.publish(messages.vector_message(state, SPEC.state_labels, stamp))
+            try:
+                wait_until(lambda: key in self.actions, 0.2, self.spin, group, 'an action')
+                return self.actions[key]
+            except TimeoutError:
+                continue
+        raise TimeoutError(f'no action for the observation stamped {seconds} s')
 
 
 def _settle(probe, seconds=1.0):
