@@ -34,7 +34,7 @@ def test_colcon_build_installs_executables_found_by_ament_index(tmp_path):
         'get_package_share_directory\n'
         "prefix = get_package_prefix('dnce_ros')\n"
         "share = get_package_share_directory('dnce_ros')\n"
-        "for exe in ('sim_bridge', 'policy_node', 'dnce'):\n"
+        "for exe in ('sim_bridge', 'policy_node', 'learner_node', 'dnce'):\n"
         "    path = os.path.join(prefix, 'lib', 'dnce_ros', exe)\n"
         "    assert os.access(path, os.X_OK), path\n"
         "assert os.path.isfile(os.path.join(share, 'package.xml'))\n"
