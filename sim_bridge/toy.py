@@ -20,6 +20,8 @@ instead of terminating, as the goal-conditioned tasks do.
 """
 from __future__ import annotations
 
+import abc
+
 import gymnasium as gym
 import numpy as np
 
@@ -60,8 +62,9 @@ class ToyMDP(GoalTask):
         self.state = self.start_state
 
     @staticmethod
+    @abc.abstractmethod
     def build_transitions(p: float) -> np.ndarray:
-        raise NotImplementedError
+        """Return the (S, A, S) transition table of the MDP for trap/branch probability p."""
 
     # -- GoalTask hooks -------------------------------------------------------------------
     def _coerce_action(self, action) -> int:
