@@ -63,26 +63,28 @@ def start_learner(group: ProcessGroup, out_dir: Path, env: dict, log_dir, **para
 def start_robots(group: ProcessGroup, task: str, robots: int, actor: str, seed: int, env: dict,
                  log_dir, learner_dir: Path | None = None, training: bool = True) -> None:
     """
-    Start the policy nodes, then (once the learner sees them) the sims.
+    Start the sims, then (once the learner sees them) the policy nodes.
 
-    Nothing moves before a sim publishes, and DDS delivers nothing that was sent before a
-    publisher and a subscriber matched; so with ``learner_dir`` we wait until the learner's
-    status shows each robot's policy_node as a publisher of ``action`` before any sim starts.
+    DDS delivers nothing sent before a publisher and a subscriber matched, and nothing moves
+    before a policy answers: a sim alone only re-sends its first observation. So with
+    ``learner_dir`` we wait until the learner's status shows each sim as a publisher of
+    ``observation`` and ``episode_end``; actions a policy sends before the learner has
+    discovered it are then counted as joining late (``joined_mid_episode``), never unknown.
     """
-    for i in range(robots):
-        group.start('policy_node', {'task': task, 'checkpoint': actor, 'training': training,
-                                    'seed': seed * 1000 + i},
-                    namespace=f'/robot_{i}', env=env, log_dir=log_dir)
-    if learner_dir is not None and robots:
-        def matched():
-            status = read_json(Path(learner_dir) / 'status.json') or {}
-            found = status.get('robots', {})
-            return all(found.get(f'/robot_{i}', {}).get('publishers', {}).get('action', 0) >= 1
-                       for i in range(robots))
-        wait_until(matched, 120.0, group=group, what='the learner to discover the policy nodes')
     for i in range(robots):
         group.start('sim_bridge', {'task': task, 'seed': seed * 100_003 + i * 10_007,
                                    'auto_reset': True, 'sample_goals': True},
+                    namespace=f'/robot_{i}', env=env, log_dir=log_dir)
+    if learner_dir is not None and robots:
+        def matched():
+            found = (read_json(Path(learner_dir) / 'status.json') or {}).get('robots', {})
+            return all(min(found.get(f'/robot_{i}', {}).get('publishers', {}).get(k, 0)
+                           for k in ('observation', 'episode_end')) >= 1
+                       for i in range(robots))
+        wait_until(matched, 120.0, group=group, what='the learner to discover the sims')
+    for i in range(robots):
+        group.start('policy_node', {'task': task, 'checkpoint': actor, 'training': training,
+                                    'seed': seed * 1000 + i},
                     namespace=f'/robot_{i}', env=env, log_dir=log_dir)
 
 

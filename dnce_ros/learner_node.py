@@ -348,6 +348,8 @@ class LearnerNode(Node):
                     self._finish()
                     return
             if not self.done:
+                while not self.episodes.empty():  # nothing received is left out of the replay
+                    self._drain(0.0)
                 self._announce()
                 self._checkpoint()
         except BaseException as exc:  # noqa: BLE001 - reported by the executor thread
@@ -395,9 +397,12 @@ def main(args=None):
         print(f'learner_node: {exc}', file=sys.stderr)
         code = 1
     finally:
-        node.stop()
         for robot in node.robots:
-            robot.assembler.flush()  # count what the stop leaves unfinished
+            robot.assembler.flush()  # assemble what can be, count what the stop leaves
+            for episode in robot.assembler.pop_episodes():
+                node.live_emitted += episode.steps
+                node.episodes.put(episode)
+        node.stop()
         try:
             node.publish_status()
         except Exception:  # noqa: BLE001 - the context may be gone after a signal

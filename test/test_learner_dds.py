@@ -44,7 +44,7 @@ def ros():
 
 
 def test_learning_rises_through_the_multi_process_ros_loop(tmp_path):
-    summary = run_learning('fetch_reach', robots=2, steps=4000, out_dir=tmp_path / 'run',
+    summary = run_learning('fetch_reach', robots=2, steps=5000, out_dir=tmp_path / 'run',
                            seed=1, eval_every=500, eval_episodes=20, overrides=SMALL,
                            timeout=600)
     assert json.loads((tmp_path / 'run' / 'summary.json').read_text()) == summary
@@ -52,7 +52,7 @@ def test_learning_rises_through_the_multi_process_ros_loop(tmp_path):
     successes = [r['eval_success'] for r in progress]
     assert progress[0]['updates'] == 0 and successes[0] <= 0.15, progress
     assert max(successes[2:]) >= max(0.3, successes[0] + 0.25), progress
-    assert summary['env_steps'] >= 4000 and summary['updates'] >= 2900
+    assert summary['env_steps'] >= 5000 and summary['updates'] >= 3900
     # Two robots fed one learner, and it lost nothing.
     status = read_json(tmp_path / 'run' / 'status.json')
     assert set(status['robots']) == {'/robot_0', '/robot_1'}
