@@ -1,13 +1,13 @@
 from glob import glob
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 package_name = 'dnce_ros'
 
 setup(
     name=package_name,
     version='0.1.0',
-    packages=['dnce_ros', 'sim_bridge', 'training'],
+    packages=find_packages(include=['dnce_ros', 'dnce_ros.*', 'sim_bridge', 'training']),
     package_data={'dnce_ros': ['checkpoints/*.safetensors']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
@@ -25,9 +25,9 @@ setup(
     entry_points={
         'console_scripts': [
             'sim_bridge = sim_bridge.node:main',
-            'policy_node = dnce_ros.policy_node:main',
-            'learner_node = dnce_ros.learner_node:main',
-            'dnce = dnce_ros.cli:main',
+            'policy_node = dnce_ros.nodes.policy_node:main',
+            'learner_node = dnce_ros.nodes.learner_node:main',
+            'dnce = dnce_ros.cli.main:main',
         ],
     },
 )

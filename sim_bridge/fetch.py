@@ -6,7 +6,8 @@ import gymnasium_robotics
 import mujoco
 import numpy as np
 
-from sim_bridge.tasks import GoalTask, TaskSpec
+from sim_bridge.goal_task import GoalTask
+from sim_bridge.tasks import TaskSpec
 
 gym.register_envs(gymnasium_robotics)
 

@@ -24,7 +24,8 @@ import numpy as np
 from sim_bridge.fetch import FetchPushTask, FetchReachTask
 from sim_bridge.sawyer import SawyerPushTask
 # RenderingUnavailable lives in the MuJoCo-free registry so that nodes can catch it.
-from sim_bridge.tasks import GoalTask, RenderingUnavailable, TaskSpec, get_spec
+from sim_bridge.goal_task import GoalTask
+from sim_bridge.tasks import RenderingUnavailable, TaskSpec, get_spec
 
 _RENDERERS: weakref.WeakSet = weakref.WeakSet()
 

@@ -41,7 +41,8 @@ import math
 import gymnasium as gym
 import numpy as np
 
-from sim_bridge.tasks import GoalTask, TaskSpec
+from sim_bridge.goal_task import GoalTask
+from sim_bridge.tasks import TaskSpec
 
 LAYOUTS = {
     'four_rooms': (

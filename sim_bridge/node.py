@@ -30,8 +30,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, JointState
 from std_srvs.srv import Trigger
 
-from dnce_ros import messages
-from dnce_ros.problem_log import ProblemLog
+from sim_bridge import wire
+from sim_bridge.problem_log import ProblemLog
 from sim_bridge.session import SimSession
 from sim_bridge.tasks import get_spec, RenderingUnavailable
 
@@ -66,22 +66,22 @@ class SimBridgeNode(Node):
         self.spec = get_spec(task)
         self.session = SimSession(task, seed, max_steps, end_on_success, auto_reset,
                                   sample_goals)
-        self.frame = messages.WORLD_FRAME
-        self.obs_pub = self.create_publisher(JointState, 'observation', messages.CONTROL_QOS)
-        self.joint_pub = self.create_publisher(JointState, 'joint_states', messages.STATE_QOS)
-        self.ee_pub = self.create_publisher(PoseStamped, 'ee_pose', messages.STATE_QOS)
-        self.clock_pub = self.create_publisher(Clock, 'clock', messages.STATE_QOS)
-        self.goal_pub = self.create_publisher(PoseStamped, 'goal', messages.GOAL_QOS)
+        self.frame = wire.WORLD_FRAME
+        self.obs_pub = self.create_publisher(JointState, 'observation', wire.CONTROL_QOS)
+        self.joint_pub = self.create_publisher(JointState, 'joint_states', wire.STATE_QOS)
+        self.ee_pub = self.create_publisher(PoseStamped, 'ee_pose', wire.STATE_QOS)
+        self.clock_pub = self.create_publisher(Clock, 'clock', wire.STATE_QOS)
+        self.goal_pub = self.create_publisher(PoseStamped, 'goal', wire.GOAL_QOS)
         self.object_pub = self.image_pub = self.goal_image_pub = None
         if self.session.env.object_pose() is not None:
             self.object_pub = self.create_publisher(PoseStamped, 'object_pose',
-                                                    messages.STATE_QOS)
+                                                    wire.STATE_QOS)
         if self.spec.is_image:
-            self.image_pub = self.create_publisher(Image, 'camera/image_raw', messages.STATE_QOS)
-            self.goal_image_pub = self.create_publisher(Image, 'goal_image', messages.GOAL_QOS)
-        self.end_pub = self.create_publisher(DiagnosticArray, 'episode_end', messages.EVENT_QOS)
-        self.create_subscription(PoseStamped, 'goal', self.on_goal, messages.GOAL_QOS)
-        self.create_subscription(JointState, 'action', self.on_action, messages.CONTROL_QOS)
+            self.image_pub = self.create_publisher(Image, 'camera/image_raw', wire.STATE_QOS)
+            self.goal_image_pub = self.create_publisher(Image, 'goal_image', wire.GOAL_QOS)
+        self.end_pub = self.create_publisher(DiagnosticArray, 'episode_end', wire.EVENT_QOS)
+        self.create_subscription(PoseStamped, 'goal', self.on_goal, wire.GOAL_QOS)
+        self.create_subscription(JointState, 'action', self.on_action, wire.CONTROL_QOS)
         self.create_service(Trigger, 'reset', self.on_reset)
         self.pending_stamp: int | None = None
         self.held_action = np.zeros(self.spec.action_dim)
@@ -97,25 +97,25 @@ class SimBridgeNode(Node):
 
     # -- publishing -----------------------------------------------------------------------
     def publish_state(self) -> None:
-        stamp = messages.time_from_seconds(self.session.sim_time)
+        stamp = wire.time_from_seconds(self.session.sim_time)
         self.clock_pub.publish(Clock(clock=stamp))
         names, positions, velocities = self.session.env.joint_states()
         joints = JointState(name=names, position=positions.tolist(),
                             velocity=velocities.tolist())
         joints.header.stamp = stamp
         self.joint_pub.publish(joints)
-        self.ee_pub.publish(messages.pose_message(self.session.env.ee_position(), stamp))
+        self.ee_pub.publish(wire.pose_message(self.session.env.ee_position(), stamp))
         if self.object_pub is not None:
             position, orientation = self.session.env.object_pose()
-            self.object_pub.publish(messages.pose_message(position, stamp,
-                                                          orientation=orientation))
+            self.object_pub.publish(wire.pose_message(position, stamp,
+                                                      orientation=orientation))
         if self.image_pub is not None:
             # Before the observation: a policy pairs the two by stamp.
-            self.image_pub.publish(messages.image_message(self.session.image(), stamp))
+            self.image_pub.publish(wire.image_message(self.session.image(), stamp))
         if self.session.running:
-            self.obs_pub.publish(messages.vector_message(self.session.state(),
-                                                         self.spec.state_labels, stamp))
-            self.pending_stamp = messages.stamp_key(stamp)
+            self.obs_pub.publish(wire.vector_message(self.session.state(),
+                                                     self.spec.state_labels, stamp))
+            self.pending_stamp = wire.stamp_key(stamp)
             self.last_sent = self.get_clock().now().nanoseconds * 1e-9
         else:
             self.pending_stamp = None
@@ -123,15 +123,15 @@ class SimBridgeNode(Node):
     def publish_terminal_observation(self, end) -> None:
         """Send s_T with the end's stamp; nothing waits for an answer to it (not pending)."""
         if end.final_state is not None:
-            stamp = messages.time_from_seconds(end.time)
+            stamp = wire.time_from_seconds(end.time)
             if self.image_pub is not None and end.final_image is not None:
-                self.image_pub.publish(messages.image_message(end.final_image, stamp))
-            self.obs_pub.publish(messages.vector_message(
+                self.image_pub.publish(wire.image_message(end.final_image, stamp))
+            self.obs_pub.publish(wire.vector_message(
                 end.final_state, self.spec.state_labels, stamp))
 
     def publish_episode_end(self, end) -> None:
-        stamp = messages.time_from_seconds(end.time)
-        self.end_pub.publish(messages.episode_end_message(
+        stamp = wire.time_from_seconds(end.time)
+        self.end_pub.publish(wire.episode_end_message(
             stamp, end.episode, end.steps, end.success, end.reason, end.final_distance,
             self.get_namespace()))
         self.get_logger().info(f'episode {end.episode} ended: {end.reason} after {end.steps} '
@@ -139,20 +139,20 @@ class SimBridgeNode(Node):
 
     def publish_goal_image(self) -> None:
         if self.goal_image_pub is not None:
-            stamp = messages.time_from_seconds(self.session.sim_time)
-            self.goal_image_pub.publish(messages.image_message(self.session.goal_image(), stamp))
+            stamp = wire.time_from_seconds(self.session.sim_time)
+            self.goal_image_pub.publish(wire.image_message(self.session.goal_image(), stamp))
 
     def after_reset(self) -> None:
         if self.session.sample_goals:
-            stamp = messages.time_from_seconds(self.session.sim_time)
+            stamp = wire.time_from_seconds(self.session.sim_time)
             self.publish_goal_image()
-            self.goal_pub.publish(messages.pose_message(self.session.goal_position, stamp))
+            self.goal_pub.publish(wire.pose_message(self.session.goal_position, stamp))
         self.publish_state()
 
     # -- callbacks ------------------------------------------------------------------------
     def on_goal(self, msg: PoseStamped) -> None:
         try:
-            position = messages.goal_position_from_pose(msg)
+            position = wire.goal_position_from_pose(msg)
             if self.session.running and np.allclose(position, self.session.goal_position):
                 return  # our own sampled goal coming back, or a repeat
             was_running = self.session.running
@@ -166,14 +166,14 @@ class SimBridgeNode(Node):
 
     def on_action(self, msg: JointState) -> None:
         try:
-            action = messages.vector_from_message(msg, self.spec.action_dim, 'action')
+            action = wire.vector_from_message(msg, self.spec.action_dim, 'action')
         except ValueError as exc:
             self.report_bad_action(f'action rejected: {exc}')
             return
         if self.mode == 'realtime':
             self.held_action = action
             return
-        if messages.stamp_key(msg.header.stamp) != self.pending_stamp:
+        if wire.stamp_key(msg.header.stamp) != self.pending_stamp:
             self.ignored_actions += 1  # a duplicate answer, or one for an older observation
             return
         self.pending_stamp = None
@@ -198,11 +198,11 @@ class SimBridgeNode(Node):
     def resend_unanswered(self) -> None:
         now = self.get_clock().now().nanoseconds * 1e-9
         if self.pending_stamp is not None and now - self.last_sent >= self.resend_period:
-            stamp = messages.time_from_seconds(self.session.sim_time)
+            stamp = wire.time_from_seconds(self.session.sim_time)
             if self.image_pub is not None:
-                self.image_pub.publish(messages.image_message(self.session.image(), stamp))
-            self.obs_pub.publish(messages.vector_message(self.session.state(),
-                                                         self.spec.state_labels, stamp))
+                self.image_pub.publish(wire.image_message(self.session.image(), stamp))
+            self.obs_pub.publish(wire.vector_message(self.session.state(),
+                                                     self.spec.state_labels, stamp))
             self.last_sent = now
 
     def on_reset(self, request, response):

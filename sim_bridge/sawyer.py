@@ -10,7 +10,8 @@ import mujoco
 import numpy as np
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
-from sim_bridge.tasks import GoalTask, TaskSpec
+from sim_bridge.goal_task import GoalTask
+from sim_bridge.tasks import TaskSpec
 
 
 def make_metaworld(env_name: str):

@@ -25,7 +25,8 @@ import abc
 import gymnasium as gym
 import numpy as np
 
-from sim_bridge.tasks import GoalTask, TaskSpec
+from sim_bridge.goal_task import GoalTask
+from sim_bridge.tasks import TaskSpec
 
 
 class ToyMDP(GoalTask):

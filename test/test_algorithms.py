@@ -8,7 +8,7 @@ import torch
 from sim_bridge.tasks import get_spec
 from training import algorithms, checkpoint, losses, quantities
 from training.agent import Agent, frozen
-from training.bench_update import run_update_bench
+from dnce_ros.bench.update import run_update_bench
 from training.config import TrainConfig
 from training.replay import EpisodeReplay
 

@@ -14,8 +14,10 @@ import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 
-from dnce_ros import bags, messages
-from dnce_ros.processes import ProcessGroup, ros_environment, wait_until
+from dnce_ros.data import bags
+
+from sim_bridge import wire
+from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
 from sim_bridge.tasks import get_spec
 
 SPEC = get_spec('fetch_reach')
@@ -25,7 +27,7 @@ def _train(bag_dirs, out, *extra):
     """Run ``dnce train --bag`` with tiny networks (and, unless given, 20 updates)."""
     extra = extra or ('--updates', '20')
     return subprocess.run(
-        [sys.executable, '-m', 'dnce_ros.cli', 'train', '--bag', *map(str, bag_dirs), '--out',
+        [sys.executable, '-m', 'dnce_ros.cli.main', 'train', '--bag', *map(str, bag_dirs), '--out',
          str(out), '--min-replay', '50', '--batch-size', '16', '--eval-episodes', '1',
          '--set', 'hidden=[32,32]', '--set', 'bins=5', '--device', 'cpu', '--quiet', *extra],
         capture_output=True, text=True, timeout=300, env={**os.environ, 'OMP_NUM_THREADS': '1'})
@@ -40,7 +42,7 @@ class EndCounter(Node):
         super().__init__('end_counter')
         self.ends = []
         self.create_subscription(DiagnosticArray, 'episode_end', self.ends.append,
-                                 messages.EVENT_QOS)
+                                 wire.EVENT_QOS)
 
 
 @pytest.mark.dds

@@ -1,11 +1,11 @@
 """``dnce bench env`` prints its table and ends with one JSON line, ratios first."""
 import json
 
-from dnce_ros import cli
+from dnce_ros.cli.main import main as dnce_main
 
 
 def test_bench_env_prints_a_table_then_json(capsys):
-    assert cli.main(['bench', 'env', '--steps', '30', '--tasks', 'toy_trap',
+    assert dnce_main(['bench', 'env', '--steps', '30', '--tasks', 'toy_trap',
                      'maze2d_stochastic']) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[0].split()[:2] == ['task', 'raw/s']
@@ -16,5 +16,5 @@ def test_bench_env_prints_a_table_then_json(capsys):
 
 
 def test_bench_env_refuses_an_unknown_task(capsys):
-    assert cli.main(['bench', 'env', '--tasks', 'nope']) == 2
+    assert dnce_main(['bench', 'env', '--tasks', 'nope']) == 2
     assert 'valid tasks: fetch_reach' in capsys.readouterr().err

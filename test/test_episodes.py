@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from dnce_ros.episodes import COUNTED, EpisodeAssembler
+from dnce_ros.data.episodes import COUNTED, EpisodeAssembler
 
 S, A = 3, 2
 DT = 40_000_000  # 40 ms in ns

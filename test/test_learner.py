@@ -11,10 +11,10 @@ import pytest
 from builtin_interfaces.msg import Time
 from sensor_msgs.msg import JointState
 
-from dnce_ros import bags
-from dnce_ros.learning import LearnerCore
-from dnce_ros.policy import load_actor
-from dnce_ros.policy_updates import ActionOutlet, ActorUpdates
+from dnce_ros.data import bags
+from training.learner_core import LearnerCore
+from dnce_ros.control.policy import load_actor
+from dnce_ros.control.actor_updates import ActionOutlet, ActorUpdates
 from sim_bridge.session import SimSession
 from sim_bridge.tasks import get_spec
 from training import checkpoint
@@ -151,7 +151,7 @@ def test_train_from_a_bag_on_the_command_line(tmp_path):
     bags.write_rollout_bag(bag, SPEC, bags.random_rollouts('fetch_reach', 300, seed=3))
     out = tmp_path / 'run'
     proc = subprocess.run(
-        [sys.executable, '-m', 'dnce_ros.cli', 'train', '--bag', str(bag), '--out', str(out),
+        [sys.executable, '-m', 'dnce_ros.cli.main', 'train', '--bag', str(bag), '--out', str(out),
          '--min-replay', '200', '--batch-size', '16', '--eval-episodes', '2', '--set',
          'hidden=[32,32]', '--set', 'bins=5', '--device', 'cpu', '--quiet'],
         capture_output=True, text=True, timeout=300, env={**os.environ, 'OMP_NUM_THREADS': '1'})
@@ -168,7 +168,7 @@ def test_train_from_a_bag_on_the_command_line(tmp_path):
 def test_train_refuses_a_bag_with_too_little_data(tmp_path):
     bag = tmp_path / 'bag'
     bags.write_rollout_bag(bag, SPEC, bags.random_rollouts('fetch_reach', 100))
-    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli', 'train', '--bag', str(bag),
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli.main', 'train', '--bag', str(bag),
                            '--out', str(tmp_path / 'run'), '--quiet'],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2

@@ -22,10 +22,12 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from dnce_ros import bags, learner_qos, messages
-from dnce_ros.learn import read_json, read_progress, run_learning
-from dnce_ros.policy import load_actor
-from dnce_ros.processes import ProcessGroup, ros_environment, wait_until
+from dnce_ros.data import bags
+
+from sim_bridge import wire
+from dnce_ros.orchestration.learn import read_json, read_progress, run_learning
+from dnce_ros.control.policy import load_actor
+from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
 from sim_bridge.tasks import get_spec
 from training import checkpoint
 from training.networks import TanhGaussianActor
@@ -68,16 +70,16 @@ def test_learning_rises_through_the_multi_process_ros_loop(tmp_path):
 class Probe(Node):
     def __init__(self, namespace=''):
         super().__init__('probe', namespace=namespace)
-        self.goal_pub = self.create_publisher(PoseStamped, 'goal', messages.GOAL_QOS)
-        self.obs_pub = self.create_publisher(JointState, 'observation', messages.CONTROL_QOS)
-        self.act_pub = self.create_publisher(JointState, 'action', messages.CONTROL_QOS)
-        self.end_pub = self.create_publisher(DiagnosticArray, 'episode_end', messages.EVENT_QOS)
-        self.update_pub = self.create_publisher(String, 'policy_update', learner_qos.UPDATE_QOS)
+        self.goal_pub = self.create_publisher(PoseStamped, 'goal', wire.GOAL_QOS)
+        self.obs_pub = self.create_publisher(JointState, 'observation', wire.CONTROL_QOS)
+        self.act_pub = self.create_publisher(JointState, 'action', wire.CONTROL_QOS)
+        self.end_pub = self.create_publisher(DiagnosticArray, 'episode_end', wire.EVENT_QOS)
+        self.update_pub = self.create_publisher(String, 'policy_update', wire.UPDATE_QOS)
         self.actions = {}
-        self.create_subscription(JointState, 'action', self._on_action, messages.CONTROL_QOS)
+        self.create_subscription(JointState, 'action', self._on_action, wire.CONTROL_QOS)
 
     def _on_action(self, msg):
-        self.actions.setdefault(messages.stamp_key(msg.header.stamp), np.array(msg.position))
+        self.actions.setdefault(wire.stamp_key(msg.header.stamp), np.array(msg.position))
 
     def spin(self, seconds=0.01):
         rclpy.spin_once(self, timeout_sec=seconds)
@@ -109,7 +111,7 @@ def test_policy_node_swaps_actors_between_steps_and_refuses_unreadable_files(tmp
                    and probe.count_subscribers('policy_update') >= 1, 30.0, probe.spin, group,
                    'policy_node')
         goal = np.add(SPEC.goal_low, SPEC.goal_high) / 2
-        probe.goal_pub.publish(messages.pose_message(goal, messages.time_from_seconds(0)))
+        probe.goal_pub.publish(wire.pose_message(goal, wire.time_from_seconds(0)))
         probe.settle(0.5)
         rng = np.random.default_rng(0)
         sent = {}
@@ -122,15 +124,15 @@ def test_policy_node_swaps_actors_between_steps_and_refuses_unreadable_files(tmp
                 probe.update_pub.publish(String(data=str(tmp_path / 'missing.safetensors')))
             state = rng.normal(size=SPEC.state_dim) * 0.1 + np.r_[goal, np.zeros(7)]
             sent[k] = np.concatenate([state, SPEC.goal_from_position(goal)])
-            stamp = messages.time_from_seconds(k * 0.04)
-            probe.obs_pub.publish(messages.vector_message(state, SPEC.state_labels, stamp))
-            key = messages.stamp_key(stamp)
+            stamp = wire.time_from_seconds(k * 0.04)
+            probe.obs_pub.publish(wire.vector_message(state, SPEC.state_labels, stamp))
+            key = wire.stamp_key(stamp)
             wait_until(lambda: key in probe.actions, 10.0, probe.spin, group,
                        f'the answer to observation {k}')
         assert policy.alive()
     which = []
     for k, obs in sent.items():
-        action = probe.actions[messages.stamp_key(messages.time_from_seconds(k * 0.04))]
+        action = probe.actions[wire.stamp_key(wire.time_from_seconds(k * 0.04))]
         a, b = first(obs[None])[0], second(obs[None])[0]
         assert np.allclose(action, a, atol=1e-5) or np.allclose(action, b, atol=1e-5), k
         which.append('b' if np.allclose(action, b, atol=1e-5) else 'a')
@@ -151,14 +153,14 @@ def _stream(episodes, seed=0):
         states = rng.normal(size=(steps + 1, SPEC.state_dim))
         actions = rng.uniform(-1, 1, size=(steps, SPEC.action_dim))
         for t in range(steps + 1):
-            stamp = messages.time_from_seconds(k * dt / 1e9)
-            out.append(('obs', messages.vector_message(states[t], SPEC.state_labels, stamp)))
+            stamp = wire.time_from_seconds(k * dt / 1e9)
+            out.append(('obs', wire.vector_message(states[t], SPEC.state_labels, stamp)))
             if t < steps:
-                out.append(('act', messages.vector_message(actions[t], SPEC.action_labels,
-                                                           stamp)))
+                out.append(('act', wire.vector_message(actions[t], SPEC.action_labels,
+                                                       stamp)))
                 k += 1
-        out.append(('end', messages.episode_end_message(
-            messages.time_from_seconds(k * dt / 1e9), 0, steps, False, 'time_limit', 0.1)))
+        out.append(('end', wire.episode_end_message(
+            wire.time_from_seconds(k * dt / 1e9), 0, steps, False, 'time_limit', 0.1)))
         k += 1
         yield states, actions, out
         out = []
@@ -183,7 +185,7 @@ def test_learner_assembles_exact_episodes_from_duplicates_and_disorder(tmp_path,
             expected.append((states, actions))
             if n == 3:  # the last one in order, after an action that answers no observation
                 first = msgs[0][1].header.stamp
-                probe.act_pub.publish(messages.vector_message(
+                probe.act_pub.publish(wire.vector_message(
                     np.zeros(4), SPEC.action_labels,
                     Time(sec=first.sec, nanosec=first.nanosec + 1)))
                 order = range(len(msgs))
@@ -265,7 +267,7 @@ def test_learner_refuses_a_bag_without_a_needed_topic(tmp_path):
         store = bags.typestore()
         writer.add_connection('/observation', 'sensor_msgs/msg/JointState', typestore=store)
         writer.add_connection('/tf', 'tf2_msgs/msg/TFMessage', typestore=store)
-    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.learner_node', '--ros-args', '-p',
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.nodes.learner_node', '--ros-args', '-p',
                            f'out_dir:={tmp_path / "out"}', '-p', f'bags:=[{bag}]'],
                           env=ros_environment(), capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1

@@ -15,9 +15,9 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from dnce_ros import messages
-from dnce_ros.demo import DemoClient, run_goals, sample_goals, wait_for_graph
-from dnce_ros.processes import ProcessGroup, ros_environment, wait_until
+from sim_bridge import wire
+from dnce_ros.orchestration.demo import DemoClient, run_goals, sample_goals, wait_for_graph
+from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
 from sim_bridge.tasks import get_spec
 
 pytestmark = pytest.mark.dds
@@ -60,17 +60,17 @@ def default_context():
 class Probe(Node):
     def __init__(self):
         super().__init__('probe')
-        self.goal_pub = self.create_publisher(PoseStamped, 'goal', messages.GOAL_QOS)
-        self.obs_pub = self.create_publisher(JointState, 'observation', messages.CONTROL_QOS)
-        self.act_pub = self.create_publisher(JointState, 'action', messages.CONTROL_QOS)
+        self.goal_pub = self.create_publisher(PoseStamped, 'goal', wire.GOAL_QOS)
+        self.obs_pub = self.create_publisher(JointState, 'observation', wire.CONTROL_QOS)
+        self.act_pub = self.create_publisher(JointState, 'action', wire.CONTROL_QOS)
         self.actions = {}
         self.observations = []
-        self.create_subscription(JointState, 'action', self._on_action, messages.CONTROL_QOS)
+        self.create_subscription(JointState, 'action', self._on_action, wire.CONTROL_QOS)
         self.create_subscription(JointState, 'observation', self.observations.append,
-                                 messages.CONTROL_QOS)
+                                 wire.CONTROL_QOS)
 
     def _on_action(self, msg):
-        self.actions[messages.stamp_key(msg.header.stamp)] = np.array(msg.position)
+        self.actions[wire.stamp_key(msg.header.stamp)] = np.array(msg.position)
 
     def spin(self, seconds):
         rclpy.spin_once(self, timeout_sec=seconds)
@@ -78,10 +78,10 @@ class Probe(Node):
     def ask(self, state, seconds, group):
         # Re-send (same stamp) until answered, as sim_bridge does: the first copy can beat
         # the latched goal or discovery to the policy and go unanswered.
-        stamp = messages.time_from_seconds(seconds)
-        key = messages.stamp_key(stamp)
+        stamp = wire.time_from_seconds(seconds)
+        key = wire.stamp_key(stamp)
         for _ in range(50):
-            self.obs_pub.publish(messages.vector_message(state, SPEC.state_labels, stamp))
+            self.obs_pub.publish(wire.vector_message(state, SPEC.state_labels, stamp))
             try:
                 wait_until(lambda: key in self.actions, 0.2, self.spin, group, 'an action')
                 return self.actions[key]
@@ -105,27 +105,27 @@ def test_policy_node_survives_bad_goals_and_observations(tmp_path):
                    and probe.count_subscribers('goal') >= 1, 30.0, probe.spin, group,
                    'policy_node')
         good = np.add(SPEC.goal_low, SPEC.goal_high) / 2
-        probe.goal_pub.publish(messages.pose_message(good, messages.time_from_seconds(0)))
+        probe.goal_pub.publish(wire.pose_message(good, wire.time_from_seconds(0)))
         state = np.linspace(-0.1, 0.1, SPEC.state_dim) + np.r_[good, np.zeros(7)]
         first = probe.ask(state, 1.0, group)
 
-        nan_goal = messages.pose_message(good, messages.time_from_seconds(0))
+        nan_goal = wire.pose_message(good, wire.time_from_seconds(0))
         nan_goal.pose.position.y = float('nan')
         probe.goal_pub.publish(nan_goal)
         _settle(probe, 0.5)
-        probe.goal_pub.publish(messages.pose_message(good + 0.05, messages.time_from_seconds(0),
-                                                     frame='map'))
+        probe.goal_pub.publish(wire.pose_message(good + 0.05, wire.time_from_seconds(0),
+                                                 frame='map'))
         _settle(probe, 0.5)
-        probe.goal_pub.publish(messages.pose_message((9.0, 9.0, 9.0),
-                                                     messages.time_from_seconds(0)))
+        probe.goal_pub.publish(wire.pose_message((9.0, 9.0, 9.0),
+                                                 wire.time_from_seconds(0)))
         _settle(probe, 0.5)
-        probe.obs_pub.publish(messages.vector_message(np.zeros(7), ['x'] * 7,
-                                                      messages.time_from_seconds(2.0)))
+        probe.obs_pub.publish(wire.vector_message(np.zeros(7), ['x'] * 7,
+                                                  wire.time_from_seconds(2.0)))
         _settle(probe, 0.5)
         again = probe.ask(state, 3.0, group)
         assert policy.alive()
         np.testing.assert_array_equal(again, first)  # the previous goal stayed
-        assert messages.stamp_key(messages.time_from_seconds(2.0)) not in probe.actions
+        assert wire.stamp_key(wire.time_from_seconds(2.0)) not in probe.actions
         probe.destroy_node()
     log = policy.log_tail(200)
     warnings = [line for line in log.splitlines() if 'goal rejected' in line]
@@ -146,23 +146,23 @@ def test_sim_bridge_pairs_actions_by_stamp_and_survives_bad_actions(tmp_path):
                    and probe.count_publishers('observation') >= 1, 30.0, probe.spin, group,
                    'sim_bridge')
         goal = np.array(SPEC.goal_high) - 0.02
-        probe.goal_pub.publish(messages.pose_message(goal, messages.time_from_seconds(0)))
+        probe.goal_pub.publish(wire.pose_message(goal, wire.time_from_seconds(0)))
         wait_until(lambda: probe.observations, 10.0, probe.spin, group, 'an observation')
         first = probe.observations[-1]
         stamp = first.header.stamp
         # Wrong length, NaN, and a stale stamp: none may step the sim.
-        probe.act_pub.publish(messages.vector_message(np.zeros(3), 'abc', stamp))
-        probe.act_pub.publish(messages.vector_message([np.nan, 0, 0, 0], 'abcd', stamp))
-        probe.act_pub.publish(messages.vector_message(np.ones(4), 'abcd',
-                                                      messages.time_from_seconds(99.0)))
+        probe.act_pub.publish(wire.vector_message(np.zeros(3), 'abc', stamp))
+        probe.act_pub.publish(wire.vector_message([np.nan, 0, 0, 0], 'abcd', stamp))
+        probe.act_pub.publish(wire.vector_message(np.ones(4), 'abcd',
+                                                  wire.time_from_seconds(99.0)))
         _settle(probe, 0.5)
-        stamps = {messages.stamp_key(o.header.stamp) for o in probe.observations}
-        assert stamps == {messages.stamp_key(stamp)}  # only re-sends of the first observation
-        probe.act_pub.publish(messages.vector_message(np.ones(4), 'abcd', stamp))
-        wait_until(lambda: messages.stamp_key(probe.observations[-1].header.stamp)
-                   != messages.stamp_key(stamp), 10.0, probe.spin, group, 'the next step')
+        stamps = {wire.stamp_key(o.header.stamp) for o in probe.observations}
+        assert stamps == {wire.stamp_key(stamp)}  # only re-sends of the first observation
+        probe.act_pub.publish(wire.vector_message(np.ones(4), 'abcd', stamp))
+        wait_until(lambda: wire.stamp_key(probe.observations[-1].header.stamp)
+                   != wire.stamp_key(stamp), 10.0, probe.spin, group, 'the next step')
         step = probe.observations[-1]
-        assert messages.stamp_key(step.header.stamp) == round(SPEC.control_dt * 1e9)
+        assert wire.stamp_key(step.header.stamp) == round(SPEC.control_dt * 1e9)
         assert np.linalg.norm(np.subtract(step.position[:3], first.position[:3])) > 1e-3
         assert sim.alive()
         probe.destroy_node()
@@ -178,7 +178,7 @@ def test_policy_node_stops_at_start_on_a_bad_checkpoint(tmp_path, checkpoint, re
     if checkpoint == 'BAD':
         checkpoint = str(tmp_path / 'bad.safetensors')
         (tmp_path / 'bad.safetensors').write_text('garbage')
-    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.policy_node', '--ros-args', '-p',
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.nodes.policy_node', '--ros-args', '-p',
                            f'checkpoint:={checkpoint}'], env=ros_environment(),
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
@@ -195,7 +195,7 @@ def test_unknown_task_stops_sim_bridge_with_the_valid_names():
 
 
 def test_demo_exits_non_zero_when_a_node_dies(tmp_path):
-    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli', 'demo', '--goals', '2',
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli.main', 'demo', '--goals', '2',
                            '--checkpoint', str(tmp_path / 'missing.safetensors')],
                           env=ros_environment(), capture_output=True, text=True, timeout=180)
     assert proc.returncode == 1
@@ -206,7 +206,7 @@ def test_params_file_is_read(tmp_path):
     params = tmp_path / 'policy.yaml'
     params.write_text('/**/policy_node:\n  ros__parameters:\n'
                       f'    checkpoint: {tmp_path / "from_yaml.safetensors"}\n')
-    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.policy_node', '--ros-args',
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.nodes.policy_node', '--ros-args',
                            '--params-file', str(params)], env=ros_environment(),
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and 'from_yaml.safetensors does not exist' in proc.stderr

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from dnce_ros.policy import GoalReachingPolicy, NumpyActor, default_checkpoint, load_actor
+from dnce_ros.control.policy import GoalReachingPolicy, NumpyActor, default_checkpoint, load_actor
 from sim_bridge.tasks import get_spec
 from training import checkpoint
 from training.networks import TanhGaussianActor

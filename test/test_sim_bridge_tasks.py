@@ -19,10 +19,10 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, JointState
 
-from dnce_ros import messages
-from dnce_ros.demo import DemoClient, run_goals, wait_for_graph
-from dnce_ros.policy import GoalReachingPolicy, StampPairer, load_actor
-from dnce_ros.processes import ProcessGroup, ros_environment, wait_until
+from sim_bridge import wire
+from dnce_ros.orchestration.demo import DemoClient, run_goals, wait_for_graph
+from dnce_ros.control.policy import GoalReachingPolicy, StampPairer, load_actor
+from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
 from sim_bridge import tasks
 from sim_bridge.session import SimSession
 from training import checkpoint
@@ -151,20 +151,20 @@ class Watcher(Node):
 
     def __init__(self):
         super().__init__('watcher')
-        self.goal_pub = self.create_publisher(PoseStamped, 'goal', messages.GOAL_QOS)
-        self.act_pub = self.create_publisher(JointState, 'action', messages.CONTROL_QOS)
+        self.goal_pub = self.create_publisher(PoseStamped, 'goal', wire.GOAL_QOS)
+        self.act_pub = self.create_publisher(JointState, 'action', wire.CONTROL_QOS)
         self.observations, self.joints, self.clock = [], [], []
         self.objects, self.images, self.goal_images = {}, {}, []
-        key = messages.stamp_key
+        key = wire.stamp_key
         sub = self.create_subscription
-        sub(JointState, 'observation', self.observations.append, messages.CONTROL_QOS)
-        sub(JointState, 'joint_states', self.joints.append, messages.STATE_QOS)
-        sub(Clock, 'clock', lambda m: self.clock.append(key(m.clock)), messages.STATE_QOS)
+        sub(JointState, 'observation', self.observations.append, wire.CONTROL_QOS)
+        sub(JointState, 'joint_states', self.joints.append, wire.STATE_QOS)
+        sub(Clock, 'clock', lambda m: self.clock.append(key(m.clock)), wire.STATE_QOS)
         sub(PoseStamped, 'object_pose',
-            lambda m: self.objects.__setitem__(key(m.header.stamp), m), messages.STATE_QOS)
+            lambda m: self.objects.__setitem__(key(m.header.stamp), m), wire.STATE_QOS)
         sub(Image, 'camera/image_raw',
-            lambda m: self.images.__setitem__(key(m.header.stamp), m), messages.STATE_QOS)
-        sub(Image, 'goal_image', self.goal_images.append, messages.GOAL_QOS)
+            lambda m: self.images.__setitem__(key(m.header.stamp), m), wire.STATE_QOS)
+        sub(Image, 'goal_image', self.goal_images.append, wire.GOAL_QOS)
 
     def spin(self, seconds):
         rclpy.spin_once(self, timeout_sec=seconds)
@@ -175,7 +175,7 @@ class Watcher(Node):
             self.spin(0.02)
 
     def stamps(self):
-        return sorted({messages.stamp_key(o.header.stamp) for o in self.observations})
+        return sorted({wire.stamp_key(o.header.stamp) for o in self.observations})
 
 
 FAMILIES = ['fetch_push', 'fetch_push_image', 'sawyer_push', 'maze2d_stochastic', 'toy_trap']
@@ -196,15 +196,15 @@ def test_sim_bridge_serves_the_task_over_dds(name, tmp_path, ros):
                    'sim_bridge')
         # Outside the goal space: refused (the log names the bounds), no episode starts.
         far = np.array(spec.goal_high) + [1.0, 0.0, 0.0]
-        probe.goal_pub.publish(messages.pose_message(far, messages.time_from_seconds(0)))
+        probe.goal_pub.publish(wire.pose_message(far, wire.time_from_seconds(0)))
         probe.settle(0.5)
         assert not probe.observations and not probe.goal_images
         goal = _inside_goal(spec)
-        probe.goal_pub.publish(messages.pose_message(goal, messages.time_from_seconds(0)))
+        probe.goal_pub.publish(wire.pose_message(goal, wire.time_from_seconds(0)))
         wait_until(lambda: probe.observations and probe.joints, 20.0, probe.spin, group,
                    'the first observation')
         first = probe.observations[0]
-        t0 = messages.stamp_key(first.header.stamp)
+        t0 = wire.stamp_key(first.header.stamp)
         assert list(first.name) == list(spec.state_labels)
         assert len(first.position) == len(spec.state_labels)
         names = list(probe.joints[-1].name)
@@ -235,13 +235,13 @@ def test_sim_bridge_serves_the_task_over_dds(name, tmp_path, ros):
         action = np.zeros(spec.action_dim)
         action[0] = 1.0
         labels = spec.action_labels
-        probe.act_pub.publish(messages.vector_message(action, labels, first.header.stamp))
+        probe.act_pub.publish(wire.vector_message(action, labels, first.header.stamp))
         t1 = t0 + round(spec.control_dt * 1e9)
         wait_until(lambda: t1 in probe.stamps(), 10.0, probe.spin, group, 'the step')
         # The same stamp again, and a stamp never sent: neither may step.
-        probe.act_pub.publish(messages.vector_message(action, labels, first.header.stamp))
-        probe.act_pub.publish(messages.vector_message(action, labels,
-                                                      messages.time_from_seconds(99.0)))
+        probe.act_pub.publish(wire.vector_message(action, labels, first.header.stamp))
+        probe.act_pub.publish(wire.vector_message(action, labels,
+                                                  wire.time_from_seconds(99.0)))
         probe.settle(0.6)   # > resend_period: the unanswered observation is re-sent
         assert probe.stamps() == [t0, t1]
         assert max(probe.clock) == t1

@@ -331,7 +331,7 @@ def test_maze_walls_block_and_noise_acts():
 
 
 def test_bench_reports_ratios(capsys):
-    from sim_bridge.bench_env import run_env_bench
+    from dnce_ros.bench.env import run_env_bench
     figures = run_env_bench(steps=60, task_names=['maze2d_stochastic', 'toy_chain'])
     assert set(figures['overhead_ratio']) == {'maze2d_stochastic', 'toy_chain'}
     assert list(figures)[0] == 'overhead_ratio'

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from dnce_ros import cli
-from dnce_ros.policy import GoalReachingPolicy, load_actor
+from dnce_ros.cli.main import main as dnce_main
+from dnce_ros.control.policy import GoalReachingPolicy, load_actor
 from sim_bridge import tasks
 
 STATE_TASKS = [t for t in tasks.TASKS if not tasks.get_spec(t).is_image]
@@ -37,11 +37,11 @@ def _train(tmp_path, task, steps, min_replay, batch_size):
     out = tmp_path / 'run'
     stdout = io.StringIO()
     with contextlib.redirect_stdout(stdout):
-        rc = cli.main(['train', '--task', task, '--algo', 'dnce', '--steps', str(steps),
+        rc = dnce_main(['train', '--task', task, '--algo', 'dnce', '--steps', str(steps),
                        '--min-replay', str(min_replay), '--batch-size', str(batch_size),
-                       '--eval-every', str(steps), '--eval-episodes', '1', '--num-envs', '1',
-                       '--config', str(config), '--out', str(out), '--quiet',
-                       '--device', 'cpu'])
+                        '--eval-every', str(steps), '--eval-episodes', '1', '--num-envs', '1',
+                        '--config', str(config), '--out', str(out), '--quiet',
+                        '--device', 'cpu'])
     assert rc == 0, stdout.getvalue()
     return json.loads(stdout.getvalue().strip().splitlines()[-1]), out
 

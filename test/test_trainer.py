@@ -47,16 +47,16 @@ def test_resume_without_a_checkpoint_is_a_clear_error(tmp_path):
 def test_cli_refuses_unknown_config_keys(tmp_path):
     bad = tmp_path / 'bad.yaml'
     bad.write_text('bins: 21\nlearning_rat: 0.1\n')
-    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli', 'train', '--config', str(bad),
-                           '--out', str(tmp_path / 'run')], capture_output=True, text=True,
-                          timeout=120)
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli.main', 'train',
+                           '--config', str(bad), '--out', str(tmp_path / 'run')],
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "unknown config keys ['learning_rat']" in proc.stderr
 
 
 def test_shipped_config_matches_table_1():
-    from dnce_ros.cli import _default_config
-    config = TrainConfig.from_yaml(_default_config())
+    from training.config import default_config_path
+    config = TrainConfig.from_yaml(default_config_path())
     table_1 = dict(bins=21, batch_size=256, learning_rate=3e-4, gamma=0.99, tau=0.005,
                    hidden=(256, 256), repr_dim=64, actor_random_goal_ratio=0.5,
                    replay_capacity=1_000_000, min_replay=10_000)
@@ -65,7 +65,7 @@ def test_shipped_config_matches_table_1():
 
 
 def test_eval_cli_reports_success_of_the_shipped_checkpoint():
-    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli', 'eval', '--episodes', '3'],
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli.main', 'eval', '--episodes', '3'],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout.strip().splitlines()[-1])

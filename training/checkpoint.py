@@ -4,7 +4,8 @@ Checkpoints as safetensors: tensors plus JSON metadata, never pickles.
 Layout: ``actor.*`` and ``critic.*`` are module parameters; ``optim.<name>.<i>.<key>`` the
 flattened Adam state; metadata ``config`` (TrainConfig as JSON), ``task``, ``counters`` and
 ``rng`` (numpy bit-generator state). Files are written to a temporary name and renamed, so a
-reader never sees a half-written checkpoint.
+reader never sees a half-written checkpoint. Reading (``read_numpy``) needs no torch, so
+the policy node's CPU inference stays free of it; torch is imported only where tensors are.
 """
 from __future__ import annotations
 
@@ -12,9 +13,13 @@ import json
 import os
 from pathlib import Path
 
-import torch
+from typing import TYPE_CHECKING
+
+import numpy as np
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file, save_file
+
+if TYPE_CHECKING:
+    import torch
 
 
 class CheckpointError(Exception):
@@ -22,6 +27,7 @@ class CheckpointError(Exception):
 
 
 def _optimizer_tensors(name: str, optimizer: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
+    import torch
     out = {}
     for i, state in optimizer.state_dict()['state'].items():
         for key, value in state.items():
@@ -44,6 +50,7 @@ def _load_optimizer(name: str, optimizer: torch.optim.Optimizer, tensors) -> Non
 
 def save(path: str | Path, modules: dict[str, torch.nn.Module],
          optimizers: dict[str, torch.optim.Optimizer], metadata: dict) -> None:
+    from safetensors.torch import save_file
     tensors = {}
     for name, module in modules.items():
         for key, value in module.state_dict().items():
@@ -60,19 +67,28 @@ def save(path: str | Path, modules: dict[str, torch.nn.Module],
     os.replace(tmp, path)
 
 
-def read(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
-    """Tensors and decoded metadata of a checkpoint, or CheckpointError saying why not."""
+def _read(path: str | Path, framework: str) -> tuple[dict, dict]:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f'checkpoint {path} does not exist')
     try:
-        tensors = load_file(str(path))
-        with safe_open(str(path), 'pt') as f:
+        with safe_open(str(path), framework) as f:
             raw = f.metadata() or {}
+            tensors = {key: f.get_tensor(key) for key in f.keys()}
         metadata = {k: json.loads(v) for k, v in raw.items()}
     except (SafetensorError, OSError, ValueError) as exc:
         raise CheckpointError(f'checkpoint {path} is not a readable safetensors file: {exc}')
     return tensors, metadata
+
+
+def read(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
+    """Tensors and decoded metadata of a checkpoint, or CheckpointError saying why not."""
+    return _read(path, 'pt')
+
+
+def read_numpy(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+    """``read`` with numpy arrays instead of tensors: no torch needed."""
+    return _read(path, 'np')
 
 
 def load_into(tensors: dict[str, torch.Tensor], modules: dict[str, torch.nn.Module],
@@ -95,6 +111,7 @@ def export_weights(src: str | Path, dst: str | Path) -> None:
     This is what ships inside the package: a third of the size, and all that inference or
     a warm start needs.
     """
+    from safetensors.torch import save_file
     tensors, metadata = read(src)
     kept = {k: v.contiguous() for k, v in tensors.items() if not k.startswith('optim.')}
     dst = Path(dst)

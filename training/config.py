@@ -7,6 +7,15 @@ from pathlib import Path
 import yaml
 
 
+def default_config_path() -> Path:
+    """Return config/dnce.yaml: beside the sources, or in the installed package's share."""
+    here = Path(__file__).resolve().parent.parent / 'config' / 'dnce.yaml'
+    if here.exists():
+        return here
+    from ament_index_python.packages import get_package_share_directory
+    return Path(get_package_share_directory('dnce_ros')) / 'config' / 'dnce.yaml'
+
+
 @dataclasses.dataclass
 class TrainConfig:
     task: str = 'fetch_reach'

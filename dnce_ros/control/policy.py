@@ -71,7 +71,7 @@ class TorchActor:
 
 def load_actor(path: str | Path, spec: TaskSpec, device: str = 'cpu'):
     """Load the actor of a checkpoint for ``spec``; CheckpointError says why it cannot."""
-    tensors, meta = ckpt.read(path)
+    tensors, meta = ckpt.read_numpy(path)
     if meta.get('task') not in (None, spec.name):
         raise ckpt.CheckpointError(
             f'checkpoint {path} was trained on task {meta["task"]!r}, not {spec.name!r}')
@@ -81,11 +81,11 @@ def load_actor(path: str | Path, spec: TaskSpec, device: str = 'cpu'):
         import torch
         device = 'cuda' if torch.cuda.is_available() else 'cpu'
     if device == 'cpu' and not spec.is_image:
-        actor = NumpyActor({k: v.numpy() for k, v in tensors.items() if k.startswith('actor.')})
+        actor = NumpyActor({k: v for k, v in tensors.items() if k.startswith('actor.')})
     else:
         hidden = meta.get('config', {}).get('hidden', [256, 256])
         try:
-            actor = TorchActor(tensors, spec.obs_dim, spec.action_dim, hidden, device,
+            actor = TorchActor(ckpt.read(path)[0], spec.obs_dim, spec.action_dim, hidden, device,
                                spec.image_shape)
         except (KeyError, RuntimeError) as exc:  # tensors missing or of other shapes
             raise ckpt.CheckpointError(

@@ -4,15 +4,15 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from dnce_ros import messages
+from sim_bridge import wire
 
 
 class EchoNode(Node):
     def __init__(self):
         super().__init__('echo_node')
-        self.pub = self.create_publisher(JointState, 'action', messages.CONTROL_QOS)
+        self.pub = self.create_publisher(JointState, 'action', wire.CONTROL_QOS)
         self.create_subscription(JointState, 'observation', self.pub.publish,
-                                 messages.CONTROL_QOS)
+                                 wire.CONTROL_QOS)
 
 
 def main(args=None):

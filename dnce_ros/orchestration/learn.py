@@ -17,7 +17,7 @@ import signal
 import time
 from pathlib import Path
 
-from dnce_ros.processes import ProcessGroup, ros_environment, wait_until
+from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
 
 
 @contextlib.contextmanager
@@ -52,7 +52,7 @@ def first_reaching(rows: list[dict], threshold: float) -> dict | None:
 
 
 def start_learner(group: ProcessGroup, out_dir: Path, env: dict, log_dir, **params):
-    from dnce_ros.learner_node import OVERRIDES
+    from dnce_ros.nodes.learner_node import OVERRIDES
     from rclpy.parameter import Parameter
     params = {k: float(v) if OVERRIDES.get(k) == Parameter.Type.DOUBLE else v
               for k, v in params.items() if v is not None and v != ''}

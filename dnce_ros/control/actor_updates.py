@@ -13,7 +13,7 @@ from __future__ import annotations
 import threading
 from typing import Callable
 
-from dnce_ros import messages
+from sim_bridge import wire
 
 
 class ActorUpdates:
@@ -91,7 +91,7 @@ class ActionOutlet:
         self._last_msg = None
 
     def publish(self, msg) -> None:
-        key = messages.stamp_key(msg.header.stamp)
+        key = wire.stamp_key(msg.header.stamp)
         if key == self._last_key:
             msg = self._last_msg  # a re-sent observation: the answer already given
             self.repeats += 1

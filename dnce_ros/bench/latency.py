@@ -15,8 +15,8 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from dnce_ros import messages
-from dnce_ros.processes import ProcessGroup, ros_environment, wait_until
+from sim_bridge import wire
+from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
 from sim_bridge.tasks import get_spec
 
 
@@ -24,16 +24,16 @@ class RoundTripClient(Node):
     def __init__(self, targets: list[str]):
         super().__init__('latency_bench')
         self.obs_pubs = {t: self.create_publisher(JointState, f'{t}/observation',
-                                                  messages.CONTROL_QOS) for t in targets}
-        self.goal_pubs = {t: self.create_publisher(PoseStamped, f'{t}/goal', messages.GOAL_QOS)
+                                                  wire.CONTROL_QOS) for t in targets}
+        self.goal_pubs = {t: self.create_publisher(PoseStamped, f'{t}/goal', wire.GOAL_QOS)
                           for t in targets}
         self.replies: dict[int, int] = {}
         for t in targets:
             self.create_subscription(JointState, f'{t}/action', self.on_action,
-                                     messages.CONTROL_QOS)
+                                     wire.CONTROL_QOS)
 
     def on_action(self, msg):
-        self.replies[messages.stamp_key(msg.header.stamp)] = time.perf_counter_ns()
+        self.replies[wire.stamp_key(msg.header.stamp)] = time.perf_counter_ns()
 
 
 def run_latency_bench(task: str = 'fetch_reach', rounds: int = 2000, warmup: int = 200,
@@ -54,7 +54,7 @@ def run_latency_bench(task: str = 'fetch_reach', rounds: int = 2000, warmup: int
             goal = (np.array(spec.goal_low) + np.array(spec.goal_high)) / 2
             for t in targets:
                 client.goal_pubs[t].publish(
-                    messages.pose_message(goal, messages.time_from_seconds(0)))
+                    wire.pose_message(goal, wire.time_from_seconds(0)))
             wait_until(lambda: all(client.count_subscribers(f'{t}/observation') >= 1
                                    and client.count_publishers(f'{t}/action') >= 1
                                    for t in targets), 60.0, spin, group, 'the nodes to start')
@@ -64,9 +64,9 @@ def run_latency_bench(task: str = 'fetch_reach', rounds: int = 2000, warmup: int
             for i in range(warmup + rounds):
                 for t in targets:
                     stamp_ns += 1000
-                    stamp = messages.time_from_seconds(stamp_ns * 1e-9)
-                    key = messages.stamp_key(stamp)
-                    msg = messages.vector_message(state, spec.state_labels, stamp)
+                    stamp = wire.time_from_seconds(stamp_ns * 1e-9)
+                    key = wire.stamp_key(stamp)
+                    msg = wire.vector_message(state, spec.state_labels, stamp)
                     start = time.perf_counter_ns()
                     client.obs_pubs[t].publish(msg)
                     wait_until(lambda: key in client.replies, 10.0, spin, group,

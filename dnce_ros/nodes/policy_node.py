@@ -26,10 +26,10 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Bool, String
 
-from dnce_ros import learner_qos, messages
-from dnce_ros.problem_log import ProblemLog
-from dnce_ros.policy import GoalReachingPolicy, StampPairer, default_checkpoint, load_actor
-from dnce_ros.policy_updates import ActionOutlet, ActorUpdates
+from sim_bridge import wire
+from sim_bridge.problem_log import ProblemLog
+from dnce_ros.control.policy import GoalReachingPolicy, StampPairer, default_checkpoint, load_actor
+from dnce_ros.control.actor_updates import ActionOutlet, ActorUpdates
 from sim_bridge.tasks import get_spec
 from training.checkpoint import CheckpointError
 
@@ -78,23 +78,23 @@ class PolicyNode(Node):
         self.spec = spec
         self.policy = GoalReachingPolicy(spec, actor, deterministic and not self.training, seed)
         self.action_pub = ActionOutlet(
-            self.create_publisher(JointState, 'action', messages.CONTROL_QOS), self.training)
+            self.create_publisher(JointState, 'action', wire.CONTROL_QOS), self.training)
         self.updates = ActorUpdates(lambda p: load_actor(p, spec, device),
                                     self.get_logger().info, self.get_logger().warning)
         self.create_subscription(String, 'policy_update', lambda m: self.updates.request(m.data),
-                                 learner_qos.UPDATE_QOS)
+                                 wire.UPDATE_QOS)
         if self.training:
             self.create_subscription(Bool, 'collect', lambda m: self.action_pub.set_open(m.data),
-                                     learner_qos.UPDATE_QOS)
-        self.create_subscription(PoseStamped, 'goal', self.on_goal, messages.GOAL_QOS)
+                                     wire.UPDATE_QOS)
+        self.create_subscription(PoseStamped, 'goal', self.on_goal, wire.GOAL_QOS)
         self.pairer = None
         if spec.is_image:
             self.pairer = StampPairer()
-            self.create_subscription(Image, 'goal_image', self.on_goal_image, messages.GOAL_QOS)
+            self.create_subscription(Image, 'goal_image', self.on_goal_image, wire.GOAL_QOS)
             self.create_subscription(Image, 'camera/image_raw', self.on_image,
-                                     messages.STATE_QOS)
+                                     wire.STATE_QOS)
         self.create_subscription(JointState, 'observation', self.on_observation,
-                                 messages.CONTROL_QOS)
+                                 wire.CONTROL_QOS)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.report_bad_observation = ProblemLog(self.get_logger().error)
         self.get_logger().info(f'task {task}, checkpoint {path}, device {device}; waiting for '
@@ -108,7 +108,7 @@ class PolicyNode(Node):
 
     def on_goal(self, msg: PoseStamped) -> None:
         try:
-            position = messages.goal_position_from_pose(msg)
+            position = wire.goal_position_from_pose(msg)
             self.policy.set_goal_position(position)
         except ValueError as exc:
             self.get_logger().warning(f'goal rejected, keeping the previous one: {exc}')
@@ -117,17 +117,17 @@ class PolicyNode(Node):
 
     def on_goal_image(self, msg: Image) -> None:
         try:
-            self.policy.set_goal_image(messages.image_from_message(msg, self.spec.image_shape))
+            self.policy.set_goal_image(wire.image_from_message(msg, self.spec.image_shape))
         except ValueError as exc:
             self.get_logger().warning(f'goal image rejected, keeping the previous one: {exc}')
 
     def on_image(self, msg: Image) -> None:
         try:
-            image = messages.image_from_message(msg, self.spec.image_shape)
+            image = wire.image_from_message(msg, self.spec.image_shape)
         except ValueError as exc:
             self.report_bad_observation(f'camera image rejected: {exc}')
             return
-        if self.pairer.add_image(messages.stamp_key(msg.header.stamp), image):
+        if self.pairer.add_image(wire.stamp_key(msg.header.stamp), image):
             self.answer(image, msg.header.stamp)  # its observation came first
 
     def on_observation(self, msg: JointState) -> None:
@@ -136,7 +136,7 @@ class PolicyNode(Node):
             self.on_image_observation(msg)
             return
         try:
-            state = messages.vector_from_message(msg, self.spec.state_dim, 'observation')
+            state = wire.vector_from_message(msg, self.spec.state_dim, 'observation')
         except ValueError as exc:
             self.report_bad_observation(f'observation rejected: {exc}')
             return
@@ -146,16 +146,16 @@ class PolicyNode(Node):
             return
         action = self.policy.act(state)
         self.action_pub.publish(
-            messages.vector_message(action, self.spec.action_labels, msg.header.stamp))
+            wire.vector_message(action, self.spec.action_labels, msg.header.stamp))
 
     def on_image_observation(self, msg: JointState) -> None:
         # The vector is checked, but the actor acts on the camera frame of the same stamp.
         try:
-            messages.vector_from_message(msg, len(self.spec.state_labels), 'observation')
+            wire.vector_from_message(msg, len(self.spec.state_labels), 'observation')
         except ValueError as exc:
             self.report_bad_observation(f'observation rejected: {exc}')
             return
-        image = self.pairer.add_observation(messages.stamp_key(msg.header.stamp))
+        image = self.pairer.add_observation(wire.stamp_key(msg.header.stamp))
         if image is not None:
             self.answer(image, msg.header.stamp)
 
@@ -165,7 +165,7 @@ class PolicyNode(Node):
                                    throttle_duration_sec=5.0)
             return
         action = self.policy.act(image)
-        self.action_pub.publish(messages.vector_message(action, self.spec.action_labels, stamp))
+        self.action_pub.publish(wire.vector_message(action, self.spec.action_labels, stamp))
 
 
 def main(args=None):

@@ -19,20 +19,13 @@ from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
-from dnce_ros import learner_qos, messages
-from dnce_ros.bags import BagWriter, learner_topics, robot_namespaces
+from sim_bridge import wire
+from dnce_ros.data.bags import BagWriter, learner_topics, robot_namespaces
 
 MSG_CLASSES = {'observation': JointState, 'action': JointState, 'goal': PoseStamped,
                'episode_end': DiagnosticArray}
-# What the publishers offer (stored in the bag, so ``ros2 bag play`` offers the same).
-OFFERED_QOS = {'observation': messages.CONTROL_QOS, 'action': messages.CONTROL_QOS,
-               'goal': messages.GOAL_QOS, 'episode_end': messages.EVENT_QOS}
-GOAL_RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                             reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class RecorderNode(Node):
@@ -52,10 +45,10 @@ class RecorderNode(Node):
         base = self.get_namespace().rstrip('/')
         namespaces = [base + ns if ns else base for ns in robot_namespaces(count, prefix)]
         topics = learner_topics(namespaces)
-        self.writer = BagWriter(out, [(t, msgtype, OFFERED_QOS[kind])
+        self.writer = BagWriter(out, [(t, msgtype, wire.LEARNER_TOPICS[kind][1])
                                       for t, kind, msgtype in topics], storage)
         for topic, kind, _ in topics:
-            qos = GOAL_RECORD_QOS if kind == 'goal' else learner_qos.INGEST_QOS
+            qos = wire.GOAL_RECORD_QOS if kind == 'goal' else wire.INGEST_QOS
             self.create_subscription(MSG_CLASSES[kind], topic,
                                      lambda data, topic=topic: self.writer.write(
                                          topic, time.time_ns(), data), qos, raw=True)

@@ -25,21 +25,17 @@ from pathlib import Path
 
 import yaml
 
-from dnce_ros.episodes import EpisodeAssembler, feed_message
+from dnce_ros.data.episodes import EpisodeAssembler, feed_message
+from sim_bridge import wire
 
 try:  # Python 3.14+
     from compression import zstd
 except ImportError:  # pragma: no cover - older Pythons use the backport rosbags depends on
     from backports import zstd
 
-# Learner topic -> message type (rosbag2 spelling).
-TOPIC_TYPES = {
-    'observation': 'sensor_msgs/msg/JointState',
-    'action': 'sensor_msgs/msg/JointState',
-    'goal': 'geometry_msgs/msg/PoseStamped',
-    'episode_end': 'diagnostic_msgs/msg/DiagnosticArray',
-}
-REQUIRED = ('observation', 'action', 'episode_end')
+# Learner topic -> message type (rosbag2 spelling), from the wire contract.
+TOPIC_TYPES = {kind: msgtype for kind, (msgtype, _) in wire.LEARNER_TOPICS.items()}
+REQUIRED = wire.LEARNER_REQUIRED
 STORAGES = ('mcap', 'sqlite3')
 
 
@@ -608,11 +604,8 @@ def write_rollout_bag(path, spec, rollouts, storage: str = 'mcap', namespace: st
                                                    std_msgs__msg__Header as Header)
     import numpy as np
 
-    from dnce_ros.messages import CONTROL_QOS, EVENT_QOS, GOAL_QOS
     store = typestore()
-    qos = {'observation': CONTROL_QOS, 'action': CONTROL_QOS, 'goal': GOAL_QOS,
-           'episode_end': EVENT_QOS}
-    writer = BagWriter(path, [(t, msgtype, qos[kind])
+    writer = BagWriter(path, [(t, msgtype, wire.LEARNER_TOPICS[kind][1])
                               for t, kind, msgtype in learner_topics([namespace])], storage)
     dt = int(round(spec.control_dt * 1e9))
 

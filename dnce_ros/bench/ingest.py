@@ -15,9 +15,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from dnce_ros.learn import (read_json, start_learner, start_robots, stop_children_on_sigterm,
-                            wait_for_actor)
-from dnce_ros.processes import ProcessGroup, ros_environment, wait_until
+from dnce_ros.orchestration.learn import (read_json, start_learner, start_robots,
+                                          stop_children_on_sigterm, wait_for_actor)
+from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
 
 ENDED = re.compile(r'episode \d+ ended: \w+ after (\d+) steps')
 
@@ -84,7 +84,7 @@ def run_ingest_bench(task: str = 'fetch_reach', robots=(0, 1, 2, 4), seconds: fl
                      config: str = '') -> dict:
     import os
 
-    from dnce_ros.bags import random_rollouts, write_rollout_bag
+    from dnce_ros.data.bags import random_rollouts, write_rollout_bag
     from sim_bridge.tasks import get_spec
     env = ros_environment()
     env.setdefault('OMP_NUM_THREADS', '1')

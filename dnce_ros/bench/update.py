@@ -9,7 +9,7 @@ the median over rounds. FLOPs per update are counted by ``torch.utils.flop_count
 matrix products actually executed, forward and backward) and turned into achieved GFLOP/s,
 compared with a dense 2048^3 matmul timed in the same rounds.
 
-Run: ``python -m training.bench_update [--threads 1]`` (prints a table, then one JSON line,
+Run: ``python -m dnce_ros.bench.update [--threads 1]`` (prints a table, then one JSON line,
 ratios first); ``run_update_bench()`` returns the same figures as a dict.
 """
 from __future__ import annotations

@@ -12,8 +12,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from dnce_ros import messages
-from dnce_ros.processes import ChildDied, ProcessGroup, ros_environment, wait_until
+from sim_bridge import wire
+from dnce_ros.orchestration.processes import ChildDied, ProcessGroup, ros_environment, wait_until
 from sim_bridge.tasks import get_spec
 
 
@@ -22,25 +22,25 @@ class DemoClient(Node):
 
     def __init__(self, namespace: str = ''):
         super().__init__('dnce_demo', namespace=namespace)
-        self.goal_pub = self.create_publisher(PoseStamped, 'goal', messages.GOAL_QOS)
+        self.goal_pub = self.create_publisher(PoseStamped, 'goal', wire.GOAL_QOS)
         self.reset_client = self.create_client(Trigger, 'reset')
         self.ends: list[dict] = []
         self.observed_at: dict[int, int] = {}
         self.latencies_ns: list[int] = []
         self.create_subscription(DiagnosticArray, 'episode_end',
-                                 lambda m: self.ends.append(messages.parse_episode_end(m)),
-                                 messages.EVENT_QOS)
+                                 lambda m: self.ends.append(wire.parse_episode_end(m)),
+                                 wire.EVENT_QOS)
         self.create_subscription(JointState, 'observation', self.on_observation,
-                                 messages.CONTROL_QOS)
-        self.create_subscription(JointState, 'action', self.on_action, messages.CONTROL_QOS)
+                                 wire.CONTROL_QOS)
+        self.create_subscription(JointState, 'action', self.on_action, wire.CONTROL_QOS)
 
     def on_observation(self, msg):
         # A re-sent observation (same stamp) restarts the clock: the latency is the policy's
         # answer to the copy it received, not discovery delays before it.
-        self.observed_at[messages.stamp_key(msg.header.stamp)] = time.perf_counter_ns()
+        self.observed_at[wire.stamp_key(msg.header.stamp)] = time.perf_counter_ns()
 
     def on_action(self, msg):
-        sent = self.observed_at.pop(messages.stamp_key(msg.header.stamp), None)
+        sent = self.observed_at.pop(wire.stamp_key(msg.header.stamp), None)
         if sent is not None:
             self.latencies_ns.append(time.perf_counter_ns() - sent)
 
@@ -66,7 +66,7 @@ def run_goals(client: DemoClient, group: ProcessGroup, goals: np.ndarray,
         future = client.reset_client.call_async(Trigger.Request())
         wait_until(future.done, 10.0, client.spin_for, group, 'the reset service')
         seen = len(client.ends)
-        client.goal_pub.publish(messages.pose_message(goal, client.get_clock().now().to_msg()))
+        client.goal_pub.publish(wire.pose_message(goal, client.get_clock().now().to_msg()))
         wait_until(lambda: any(e['reason'] != 'reset' for e in client.ends[seen:]),
                    episode_timeout, client.spin_for, group, 'the episode to end')
         end = next(e for e in client.ends[seen:] if e['reason'] != 'reset')

@@ -10,9 +10,9 @@ from pathlib import Path
 
 # Executable name -> module, so children run with this interpreter whether or not the
 # console scripts are on PATH.
-MODULES = {'sim_bridge': 'sim_bridge.node', 'policy_node': 'dnce_ros.policy_node',
-           'learner_node': 'dnce_ros.learner_node', 'echo_node': 'dnce_ros.echo_node',
-           'bag_recorder': 'dnce_ros.recorder'}
+MODULES = {'sim_bridge': 'sim_bridge.node', 'policy_node': 'dnce_ros.nodes.policy_node',
+           'learner_node': 'dnce_ros.nodes.learner_node', 'echo_node': 'dnce_ros.bench.echo_node',
+           'bag_recorder': 'dnce_ros.nodes.recorder'}
 
 
 def ros_environment(domain_id: int | None = None) -> dict[str, str]:

@@ -1,5 +1,9 @@
 """
-Conversions between ROS messages and the numpy vectors of the task registry, and QoS.
+The wire contract: every QoS profile, the topic table and the message conversions.
+
+This one module is what sim_bridge, policy_node, learner_node, the recorder and the bag
+readers agree on; it sits in the lowest layer (sim_bridge) so every node imports it without
+climbing. It needs rclpy and the standard messages only.
 
 Wire formats (standard types only, so pip users need no message build):
 - ``observation`` and ``action``: sensor_msgs/JointState, ``name`` = one label per component
@@ -41,6 +45,33 @@ CONTROL_QOS = _reliable(1000)
 GOAL_QOS = _reliable(1, latched=True)
 STATE_QOS = _reliable(10)
 EVENT_QOS = _reliable(100)
+
+# Learner announcements (policy_update, collect): latched, the latest reaches late joiners.
+UPDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                        reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# The learner's (and recorder's) subscriptions: compatible with the reliable publishers of
+# observation, action and episode_end, with a reader queue deep enough that a learner busy
+# for seconds loses nothing (samples wait in DDS, not in Python).
+INGEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
+                        reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+# The recorder asks for the goals' history too, not only the latest.
+GOAL_RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+# The learner's topics, per robot namespace: kind -> (rosbag2 type name, the publisher's QoS,
+# stored in bags so that ``ros2 bag play`` offers the same). Recorder, learner and bag
+# reader/writer all read this one table.
+LEARNER_TOPICS = {
+    'observation': ('sensor_msgs/msg/JointState', CONTROL_QOS),
+    'action': ('sensor_msgs/msg/JointState', CONTROL_QOS),
+    'goal': ('geometry_msgs/msg/PoseStamped', GOAL_QOS),
+    'episode_end': ('diagnostic_msgs/msg/DiagnosticArray', EVENT_QOS),
+}
+# A robot's data is usable only with these (the goal is optional).
+LEARNER_REQUIRED = ('observation', 'action', 'episode_end')
 
 
 def time_from_seconds(seconds: float) -> Time:

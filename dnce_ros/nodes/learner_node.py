@@ -3,8 +3,8 @@ learner_node: trains from the topics of one or many robots, live and from rosbag
 
 For each robot (its own namespace, or ``robot_0`` ... ``robot_{N-1}`` with ``robots:=N``) it
 subscribes ``observation``, ``action``, ``episode_end`` and ``goal``, pairs every (s, a, s')
-exactly by stamp into whole episodes (``dnce_ros.episodes``) and trains the configured
-algorithm in a worker thread at ``updates_per_env_step`` (``dnce_ros.learning``), so callbacks
+exactly by stamp into whole episodes (``dnce_ros.data.episodes``) and trains the configured
+algorithm in a worker thread at ``updates_per_env_step`` (``training.learner_core``), so callbacks
 never wait on an update. Each new actor is written atomically to ``<out_dir>/actor.safetensors``
 and its path announced on ``policy_update`` (std_msgs/String, latched) in every robot's
 namespace. ``collect`` (std_msgs/Bool, latched) tells the robots' policy nodes to pause while
@@ -32,9 +32,9 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 
-from dnce_ros import learner_qos, messages
-from dnce_ros.bags import BagError, episodes_from_bags, robot_namespaces
-from dnce_ros.episodes import EpisodeAssembler, feed_message
+from sim_bridge import wire
+from dnce_ros.data.bags import BagError, episodes_from_bags, robot_namespaces
+from dnce_ros.data.episodes import EpisodeAssembler, feed_message
 
 # TrainConfig fields that may be set as parameters (unset: from the config file).
 OVERRIDES = {'algo': Parameter.Type.STRING, 'seed': Parameter.Type.INTEGER,
@@ -71,15 +71,15 @@ class Robot:
         self.assembler = EpisodeAssembler(spec.state_dim, spec.action_dim, self.namespace,
                                           patience=node.patience, reorder=node.reorder)
         self.update_pub = node.create_publisher(String, name('policy_update'),
-                                                learner_qos.UPDATE_QOS)
-        self.collect_pub = node.create_publisher(Bool, name('collect'), learner_qos.UPDATE_QOS)
+                                                wire.UPDATE_QOS)
+        self.collect_pub = node.create_publisher(Bool, name('collect'), wire.UPDATE_QOS)
         self.subscriptions = {
             kind: node.create_subscription(msg_type, name(kind),
                                            lambda msg, kind=kind: node.on_message(self, kind, msg),
-                                           learner_qos.INGEST_QOS)
+                                           wire.INGEST_QOS)
             for kind, msg_type in (('observation', JointState), ('action', JointState),
                                    ('episode_end', DiagnosticArray))}
-        node.create_subscription(PoseStamped, name('goal'), self.on_goal, messages.GOAL_QOS)
+        node.create_subscription(PoseStamped, name('goal'), self.on_goal, wire.GOAL_QOS)
         self.goals = 0
 
     def on_goal(self, msg) -> None:
@@ -142,8 +142,8 @@ class LearnerNode(Node):
         from training.checkpoint import CheckpointError
         from training.config import TrainConfig
 
-        from dnce_ros.cli import _default_config
-        from dnce_ros.learning import LearnerCore
+        from training.config import default_config_path
+        from training.learner_core import LearnerCore
         try:
             self.spec = get_spec(task)
         except KeyError as exc:
@@ -152,7 +152,7 @@ class LearnerNode(Node):
             raise StartupError(f'{task} is an image task; learner_node learns state tasks '
                                f'(observation vectors) only')
         try:
-            self.config = TrainConfig.from_yaml(config_path or _default_config(), task=task,
+            self.config = TrainConfig.from_yaml(config_path or default_config_path(), task=task,
                                                 **overrides)
             self.core = LearnerCore(self.config, self.out_dir, device, resume, save_replay,
                                     threads, log=self.get_logger().warning)
@@ -165,7 +165,7 @@ class LearnerNode(Node):
                                    f'transitions in replay')
         self.robots = [Robot(self, ns) for ns in robot_namespaces(robots, prefix)]
         self.status_pub = self.create_publisher(DiagnosticArray, 'learner_status',
-                                                messages.EVENT_QOS)
+                                                wire.EVENT_QOS)
         self.episodes: queue.Queue = queue.Queue()
         self.announcements: queue.Queue = queue.Queue()
         self.live_emitted = 0    # transitions handed to the worker (executor thread only)

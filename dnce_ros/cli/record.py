@@ -1,0 +1,47 @@
+"""``dnce record``: record the topics the learner needs to a rosbag2 bag."""
+from __future__ import annotations
+
+import json
+import time
+
+from dnce_ros.cli.common import err
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser('record', help='record the topics the learner needs to a rosbag2 bag')
+    p.add_argument('--out', required=True, help='bag directory to create')
+    p.add_argument('--storage', default='mcap', choices=['mcap', 'sqlite3'])
+    p.add_argument('--robots', type=int, default=0,
+                   help='0: un-namespaced topics; N: /robot_0 .. /robot_{N-1}')
+    p.add_argument('--duration', type=float, default=0.0, help='seconds; 0 = until Ctrl-C')
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import rclpy
+
+    import os
+
+    from dnce_ros.orchestration.processes import ros_environment
+    from dnce_ros.nodes.recorder import RecorderNode
+    env = ros_environment()
+    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
+    rclpy.init()
+    try:
+        node = RecorderNode(args.out, args.storage, args.robots)
+    except Exception as exc:  # noqa: BLE001 - the bag exists, bad storage
+        rclpy.try_shutdown()
+        err('record', str(exc))
+        return 2
+    end = time.monotonic() + args.duration if args.duration > 0 else None
+    try:
+        while rclpy.ok() and (end is None or time.monotonic() < end):
+            rclpy.spin_once(node, timeout_sec=0.1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        counts = node.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    print(json.dumps({'bag': args.out, 'storage': args.storage, 'messages': counts}))
+    return 0
