@@ -10,3 +10,4 @@
     auto_reset: false        # true for training: reset after every episode
     sample_goals: false      # true: sample a goal at each reset and publish it on goal
     resend_period: 0.2       # lockstep: re-send an unanswered observation after this many s
+    action_timeout: 0.5      # realtime: zero motion once the last action is this old (runtime)

@@ -142,3 +142,39 @@ class SimSession:
         if self.auto_reset:
             self._reset_env()
         return end
+
+
+class HeldAction:
+    """
+    Real-time mode's command: the latest action, replaced by zero motion once it is stale.
+
+    A policy that dies or stalls must not leave the robot driving on its last command: an
+    action older than ``timeout`` seconds (0 = never stale) gives zeros until the next fresh
+    one. ``current`` reports the moment it went stale once, so the node warns once per loss.
+    """
+
+    def __init__(self, dim: int, timeout: float = 0.5):
+        self.zero = np.zeros(dim)
+        self.timeout = timeout
+        self.action = self.zero
+        self.received_at: float | None = None
+        self.stale = False
+        self.expiries = 0
+
+    def set(self, action: np.ndarray, now: float) -> None:
+        self.action, self.received_at, self.stale = np.asarray(action), now, False
+
+    def clear(self) -> None:
+        self.action, self.received_at, self.stale = self.zero, None, False
+
+    def current(self, now: float) -> tuple[np.ndarray, bool]:
+        """Return (the action to apply, True exactly when it has just gone stale)."""
+        if self.received_at is None:
+            return self.zero, False
+        if self.timeout > 0 and now - self.received_at > self.timeout:
+            went_stale = not self.stale
+            if went_stale:
+                self.stale = True
+                self.expiries += 1
+            return self.zero, went_stale
+        return self.action, False

@@ -9,15 +9,21 @@ Wire formats (standard types only, so pip users need no message build):
 - ``observation`` and ``action``: sensor_msgs/JointState, ``name`` = one label per component
   (from the task registry), ``position`` = the values, ``header.stamp`` = sim time. An action's
   stamp is the stamp of the observation it answers.
-- ``goal``: geometry_msgs/PoseStamped in frame ``world``; only the position is used.
+- ``goal``: geometry_msgs/PoseStamped in frame ``world`` or the robot's base frame
+  (``BASE_FRAMES``); only the position is used. Goals are taken from publishers of any QoS
+  (``AnyQosSubscription``).
 - ``camera/image_raw`` and ``goal_image`` (image tasks): sensor_msgs/Image, ``rgb8``, row-major
   H x W x 3, frame ``camera``; the camera frame's stamp equals the observation's stamp.
 - ``episode_end``: diagnostic_msgs/DiagnosticArray, stamp = the final observation's stamp, one
   status named ``episode`` with keys episode, steps, success, reason, final_distance.
+- ``/diagnostics``: diagnostic_msgs/DiagnosticArray once a second from every node, one status
+  named ``<node name>: <what>`` with hardware_id = the node's namespace.
 """
 from __future__ import annotations
 
+import array
 import math
+import time
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -28,6 +34,16 @@ from sensor_msgs.msg import Image, JointState
 
 WORLD_FRAME = 'world'
 CAMERA_FRAME = 'camera'
+# The robot's base frame per task family and its fixed pose in ``world`` (translation only: the
+# bases are not rotated), read from the MuJoCo models (test_ros_native.py checks them):
+# Fetch's body ``robot0:base_link``, Sawyer's ``right_arm_base_link`` (at the world origin).
+# tf2 is not on PyPI, so no /tf is published or read; this table is the transform.
+BASE_FRAMES = {'fetch': ('base_link', (0.6918, 0.7441, 0.0)),
+               'sawyer': ('base', (0.0, 0.0, 0.0))}
+# sim_bridge publishes this absolute name (what use_sim_time listens to); several sims in one
+# domain are each given ``-r /clock:=<ns>/clock`` (orchestration.processes does it).
+CLOCK_TOPIC = '/clock'
+DIAGNOSTICS_TOPIC = '/diagnostics'
 
 
 def _reliable(depth: int, latched: bool = False) -> QoSProfile:
@@ -45,6 +61,17 @@ CONTROL_QOS = _reliable(1000)
 GOAL_QOS = _reliable(1, latched=True)
 STATE_QOS = _reliable(10)
 EVENT_QOS = _reliable(100)
+# What the diagnostic_aggregator and `ros2 topic echo /diagnostics` use (the rclpy default).
+DIAGNOSTICS_QOS = _reliable(10)
+# Best effort + volatile: the one reader profile that matches every writer (reliable or best
+# effort, volatile or transient local), but it never receives a latched sample from before
+# it matched. AnyQosSubscription pairs it with a LATCHED_READER_QOS reader for that.
+ANY_WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                            reliability=ReliabilityPolicy.BEST_EFFORT,
+                            durability=DurabilityPolicy.VOLATILE)
+LATCHED_READER_QOS = _reliable(1, latched=True)
+# policy_node's goal_marker: a sphere and its label (two ids), both for a late RViz.
+MARKER_QOS = _reliable(2, latched=True)
 
 # Learner announcements (policy_update, collect): latched, the latest reaches late joiners.
 UPDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
@@ -74,6 +101,50 @@ LEARNER_TOPICS = {
 LEARNER_REQUIRED = ('observation', 'action', 'episode_end')
 
 
+class AnyQosSubscription:
+    """
+    One topic taken from publishers of any QoS, each message delivered once.
+
+    No single reader does both: a best-effort volatile reader matches every writer, a
+    reliable transient-local one is the only kind that gets a latched writer's last sample
+    when it joins late. Both are created; a reliable transient-local writer reaches both, so
+    a message equal in every field to one that arrived on the other reader within ``window``
+    seconds is dropped as that copy. Repeats on the same reader are real repeats and are delivered.
+    """
+
+    def __init__(self, node, msg_type, topic: str, callback, window: float = 2.0,
+                 depth: int = 1, raw: bool = False):
+        self.callback, self.window = callback, window
+        self.duplicates = 0
+        self._pending: dict[bytes, tuple[float, int]] = {}
+        latched = _reliable(depth, latched=True)
+        self.subscriptions = [
+            node.create_subscription(msg_type, topic, lambda m: self._on(m, 0),
+                                     ANY_WRITER_QOS, raw=raw),
+            node.create_subscription(msg_type, topic, lambda m: self._on(m, 1), latched,
+                                     raw=raw)]
+
+    def _on(self, msg, reader: int) -> None:
+        now = time.monotonic()
+        # Serializing again is no key: CDR padding bytes are not guaranteed to be equal.
+        key = msg if isinstance(msg, bytes) else repr(msg).encode()
+        if len(self._pending) > 64:
+            self._pending = {k: v for k, v in self._pending.items()
+                             if now - v[0] < self.window}
+        seen = self._pending.get(key)
+        if seen is not None and seen[1] != reader and now - seen[0] < self.window:
+            del self._pending[key]
+            self.duplicates += 1
+            return
+        self._pending[key] = (now, reader)
+        self.callback(msg)
+
+    def destroy(self, node) -> None:
+        for sub in self.subscriptions:
+            node.destroy_subscription(sub)
+        self.subscriptions = []
+
+
 def time_from_seconds(seconds: float) -> Time:
     nanoseconds = int(round(seconds * 1e9))
     return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
@@ -84,6 +155,11 @@ def stamp_key(stamp: Time) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
+def time_from_key(key: int) -> Time:
+    """Invert ``stamp_key``."""
+    return Time(sec=key // 1_000_000_000, nanosec=key % 1_000_000_000)
+
+
 def vector_message(values: np.ndarray, labels, stamp: Time) -> JointState:
     msg = JointState()
     msg.header.stamp = stamp
@@ -92,24 +168,60 @@ def vector_message(values: np.ndarray, labels, stamp: Time) -> JointState:
     return msg
 
 
+class VectorOutlet:
+    """
+    Publish vectors as JointState on one publisher, with one message object reused.
+
+    On the control path a new JointState costs more than its publish (its constructor and
+    the name-list check run in Python); publish serializes at once, so reusing the object
+    is safe.
+    """
+
+    def __init__(self, publisher, labels):
+        self.publisher = publisher
+        self.msg = JointState()
+        self.msg.name = list(labels)
+
+    def publish(self, values, stamp: Time) -> JointState:
+        self.msg.header.stamp = stamp
+        self.msg.position = np.asarray(values, dtype=np.float64).tolist()
+        self.publisher.publish(self.msg)
+        return self.msg
+
+
 def vector_from_message(msg: JointState, expected: int, what: str) -> np.ndarray:
     """Return the values of an observation/action message; ValueError names what is wrong."""
-    values = np.asarray(msg.position, dtype=np.float64)
-    if values.shape != (expected,):
-        raise ValueError(f'{what} has {values.size} values, expected {expected}')
-    if not np.all(np.isfinite(values)):
+    if len(msg.position) != expected:
+        raise ValueError(f'{what} has {len(msg.position)} values, expected {expected}')
+    if not all(map(math.isfinite, msg.position)):  # per element: numpy costs more at this size
         raise ValueError(f'{what} contains non-finite values')
-    return values
+    return np.frombuffer(msg.position, dtype=np.float64).copy() if isinstance(
+        msg.position, array.array) else np.asarray(msg.position, dtype=np.float64)
 
 
-def goal_position_from_pose(msg: PoseStamped) -> np.ndarray:
-    """Return the commanded position; ValueError names the problem (frame, NaN/inf)."""
-    if msg.header.frame_id != WORLD_FRAME:
-        raise ValueError(f'goal frame is {msg.header.frame_id!r}, expected {WORLD_FRAME!r}')
+def base_frame(task: str) -> tuple[str, tuple[float, float, float]] | None:
+    """Return (frame name, its origin in world) of the task's robot base, or None."""
+    return BASE_FRAMES.get(task.split('_')[0])
+
+
+def goal_position_from_pose(msg: PoseStamped, task: str = '') -> np.ndarray:
+    """
+    Return the commanded position in ``world``; ValueError names the problem (frame, NaN/inf).
+
+    A goal in the task's base frame (``BASE_FRAMES``) is moved into ``world`` by the fixed
+    transform of the model.
+    """
+    base = base_frame(task) if task else None
+    frame = msg.header.frame_id
+    if frame != WORLD_FRAME and (base is None or frame != base[0]):
+        accepted = repr(WORLD_FRAME) + (f' or {base[0]!r}' if base else '')
+        raise ValueError(f'goal frame is {frame!r}, expected {accepted}')
     p = msg.pose.position
     xyz = np.array([p.x, p.y, p.z], dtype=np.float64)
     if not all(math.isfinite(v) for v in xyz):
         raise ValueError(f'goal position {xyz.tolist()} is not finite')
+    if frame != WORLD_FRAME:
+        xyz = xyz + np.asarray(base[1])
     return xyz
 
 
@@ -177,3 +289,49 @@ def parse_episode_end(msg: DiagnosticArray) -> dict:
     return {'stamp': stamp_key(msg.header.stamp), 'episode': int(values['episode']),
             'steps': int(values['steps']), 'success': values['success'] == 'true',
             'reason': values['reason'], 'final_distance': float(values['final_distance'])}
+
+
+def diagnostic_status(name: str, level: bytes, message: str, values: dict,
+                      hardware_id: str = '') -> DiagnosticStatus:
+    """Return a DiagnosticStatus with every value as text (floats to 6 significant digits)."""
+    def text(v):
+        if isinstance(v, bool):
+            return str(v).lower()
+        if isinstance(v, float):
+            return f'{v:.6g}'
+        return str(v)
+    return DiagnosticStatus(level=level, name=name, message=message, hardware_id=hardware_id,
+                            values=[KeyValue(key=k, value=text(v)) for k, v in values.items()])
+
+
+def diagnostics_message(statuses, stamp: Time) -> DiagnosticArray:
+    msg = DiagnosticArray(status=list(statuses))
+    msg.header.stamp = stamp
+    return msg
+
+
+def prefixed_diagnostics(msg: DiagnosticArray, node_name: str) -> DiagnosticArray:
+    """Return a copy of a status array for /diagnostics, names as ``<node>: <name>``."""
+    statuses = [DiagnosticStatus(level=s.level, name=f'{node_name}: {s.name}',
+                                 message=s.message, hardware_id=s.hardware_id,
+                                 values=list(s.values)) for s in msg.status]
+    return diagnostics_message(statuses, msg.header.stamp)
+
+
+def goal_outcome_message(stamp: Time, goal: int, outcome: str, steps: int,
+                         final_distance: float, position, hardware_id: str = ''
+                         ) -> DiagnosticArray:
+    """``goal_outcome``: one status ``goal``; outcome reached|timed_out|cancelled|replaced."""
+    status = diagnostic_status(
+        'goal', DiagnosticStatus.OK if outcome == 'reached' else DiagnosticStatus.WARN, outcome,
+        {'goal': goal, 'outcome': outcome, 'steps': steps,
+         'final_distance': f'{final_distance:.6f}',
+         'position': ' '.join(f'{v:.4f}' for v in position)}, hardware_id)
+    return diagnostics_message([status], stamp)
+
+
+def parse_goal_outcome(msg: DiagnosticArray) -> dict:
+    values = {kv.key: kv.value for kv in msg.status[0].values}
+    return {'goal': int(values['goal']), 'outcome': values['outcome'],
+            'steps': int(values['steps']), 'final_distance': float(values['final_distance']),
+            'position': [float(v) for v in values['position'].split()]}

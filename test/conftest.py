@@ -13,7 +13,10 @@ os.environ.setdefault('MUJOCO_GL', 'egl')
 
 # Domains drawn per test from a per-run shuffled range, so parallel runs rarely meet and
 # tests of one run never do.
-_domains = list(range(1, 102))
+# DNCE_TEST_DOMAINS=LO-HI keeps a run inside its own range, for machines shared by several
+# people running tests at once (the default range is what CI uses).
+_low, _, _high = os.environ.get('DNCE_TEST_DOMAINS', '1-101').partition('-')
+_domains = list(range(int(_low), int(_high or _low) + 1))
 random.Random(os.getpid()).shuffle(_domains)
 
 

@@ -119,7 +119,7 @@ def test_default_dnce_update_is_numerically_the_reference_algorithm():
     ({'algo': 'dnce', 'consistency_weight': 0.5}, 'dnce_tc, dnce_tc1'),
     ({'algo': 'dnce_tc', 'consistency_weight': 0.0}, 'consistency_weight > 0'),
     ({'algo': 'dnce_tc', 'consistency_weight': -1.0}, 'must be >= 0'),
-    ({'algo': 'c_learning', 'tau': 0.0}, 'tau must be in'),
+    ({'algo': 'c_learning', 'tau': 0.0}, 'tau must be'),
 ])
 def test_bad_algorithm_settings_are_refused_with_the_valid_values(overrides, message):
     with pytest.raises(ValueError, match=message):
@@ -220,8 +220,16 @@ def test_image_agents_use_the_atari_cnn_and_learn_alpha(algo, tmp_path):
 
 def test_update_bench_runs_and_reports_ratios_first():
     result = run_update_bench(batch_size=16, seconds=0.0, rounds=1, matmul_size=64,
-                              algos=('dnce', 'dnce_tc', 'cnce'), show=False)
+                              algos=('dnce', 'dnce_tc', 'cnce'), show=False, seeds=2,
+                              image=False)
     assert list(result)[0] == 'ratios'
-    assert {'dnce_vs_literal', 'dnce_vs_matmul', 'dnce_tc_overhead'} <= set(result['ratios'])
-    assert set(result['updates_per_s']) == {'dnce', 'dnce_tc', 'cnce', 'literal_alg1'}
+    assert {'dnce_vs_literal', 'dnce_vs_matmul', 'dnce_tc_overhead', 'per_seed_speedup_k2',
+            'k1_engine_vs_agent'} <= set(result['ratios'])
+    precisions = ['fp32', 'bf16'] if result['matmul_gflops_bf16'] else ['fp32']
+    batched = {f'dnce_k{k}_{p}' for k in (1, 2) for p in precisions}
+    assert set(result['updates_per_s']) == {'dnce', 'dnce_tc', 'cnce', 'literal_alg1', *batched}
+    assert set(result['seed_updates_per_s']) == batched
+    # One batched call does the work of every seed it holds.
+    flops = result['gflop_per_update']
+    assert flops['dnce_k2_fp32'] == pytest.approx(2 * flops['dnce_k1_fp32'], rel=2e-2)
     assert result['gflop_per_update']['dnce'] < result['gflop_per_update']['literal_alg1']

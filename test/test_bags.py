@@ -14,7 +14,7 @@ import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 
-from dnce_ros.data import bags
+from dnce_ros.data import bag_fixtures, bag_reader, bag_topics
 
 from sim_bridge import wire
 from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
@@ -55,7 +55,7 @@ def test_live_recording_round_trips_in_mcap_and_sqlite3(tmp_path):
                                                       'storage': storage}, env=env,
                                      log_dir=tmp_path / f'logs_{storage}',
                                      extra_args=['-r', f'__node:=recorder_{storage}'])
-                         for storage in bags.STORAGES]
+                         for storage in bag_topics.STORAGES]
             counter = EndCounter()
             wait_until(lambda: counter.count_publishers('episode_end') == 0
                        and counter.count_subscribers('episode_end') >= 3, 60.0,
@@ -81,7 +81,7 @@ def test_live_recording_round_trips_in_mcap_and_sqlite3(tmp_path):
     finally:
         rclpy.try_shutdown()
     read = {}
-    for storage in bags.STORAGES:
+    for storage in bag_topics.STORAGES:
         meta = yaml.safe_load((tmp_path / storage / 'metadata.yaml').read_text())
         info = meta['rosbag2_bagfile_information']
         assert info['version'] == 9 and info['storage_identifier'] == storage
@@ -90,7 +90,7 @@ def test_live_recording_round_trips_in_mcap_and_sqlite3(tmp_path):
         assert set(topics) == {'/observation', '/action', '/goal', '/episode_end'}
         assert topics['/observation']['type_description_hash'].startswith('RIHS01_')
         assert 'transient_local' in str(topics['/goal']['offered_qos_profiles']).lower()
-        read[storage] = bags.episodes_from_bags([tmp_path / storage], SPEC)
+        read[storage] = bag_reader.episodes_from_bags([tmp_path / storage], SPEC)
     (mcap_eps, mcap_rep, mcap_asm), (sql_eps, sql_rep, sql_asm) = read['mcap'], read['sqlite3']
     assert mcap_rep[0].dropped == 0 and sql_rep[0].dropped == 0
     # A recorder may join a little late (DDS discovery), never lose what follows.
@@ -120,7 +120,7 @@ def _independent_bag(path, storage):
                                                    sensor_msgs__msg__JointState as JS,
                                                    std_msgs__msg__Header as Header,
                                                    std_msgs__msg__String as Str)
-    store = bags.typestore()
+    store = bag_topics.typestore()
     rng = np.random.default_rng(4)
     episodes = [(rng.normal(size=(n + 1, 10)), rng.uniform(-1, 1, (n, 4))) for n in (30, 12, 50)]
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
@@ -158,10 +158,10 @@ def _independent_bag(path, storage):
     return episodes
 
 
-@pytest.mark.parametrize('storage', bags.STORAGES)
+@pytest.mark.parametrize('storage', bag_topics.STORAGES)
 def test_a_bag_written_independently_with_rosbags_trains(tmp_path, storage):
     expected = _independent_bag(tmp_path / 'bag', storage)
-    episodes, reports, assembled = bags.episodes_from_bags([tmp_path / 'bag'], SPEC)
+    episodes, reports, assembled = bag_reader.episodes_from_bags([tmp_path / 'bag'], SPEC)
     assert len(episodes) == 3 and reports[0].dropped == 0
     assert assembled[0]['source'].endswith(':/arm')
     for episode, (states, actions) in zip(episodes, expected):
@@ -174,34 +174,34 @@ def test_a_bag_written_independently_with_rosbags_trains(tmp_path, storage):
 
 def test_a_bag_without_a_needed_topic_is_refused_naming_it(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
-    store = bags.typestore()
+    store = bag_topics.typestore()
     with Writer(tmp_path / 'bag', version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         for ns in ('/robot_0', '/robot_1'):
             for kind in ('observation', 'action', 'episode_end'):
                 if (ns, kind) != ('/robot_1', 'episode_end'):
-                    writer.add_connection(f'{ns}/{kind}', bags.TOPIC_TYPES[kind],
+                    writer.add_connection(f'{ns}/{kind}', bag_topics.TOPIC_TYPES[kind],
                                           typestore=store)
     proc = _train([tmp_path / 'bag'], tmp_path / 'run')
     assert proc.returncode == 2
     assert ('missing the topics the learner needs: /robot_1/episode_end '
             '(diagnostic_msgs/msg/DiagnosticArray)') in proc.stderr
-    with pytest.raises(bags.BagError, match=r'/observation .*/action .*/episode_end'):
-        bags.check_topics({'/camera/image_raw': 'sensor_msgs/msg/Image'}, 'bag')
-    with pytest.raises(bags.BagError, match='/action is std_msgs/msg/String'):
-        bags.check_topics({'/observation': 'sensor_msgs/msg/JointState',
-                           '/action': 'std_msgs/msg/String',
-                           '/episode_end': 'diagnostic_msgs/msg/DiagnosticArray'}, 'bag')
+    with pytest.raises(bag_topics.BagError, match=r'/observation .*/action .*/episode_end'):
+        bag_topics.check_topics({'/camera/image_raw': 'sensor_msgs/msg/Image'}, 'bag')
+    with pytest.raises(bag_topics.BagError, match='/action is std_msgs/msg/String'):
+        bag_topics.check_topics({'/observation': 'sensor_msgs/msg/JointState',
+                                 '/action': 'std_msgs/msg/String',
+                                 '/episode_end': 'diagnostic_msgs/msg/DiagnosticArray'}, 'bag')
 
 
 @pytest.fixture(scope='module')
 def rollouts():
-    return bags.random_rollouts('fetch_reach', 1500, seed=8)
+    return bag_fixtures.random_rollouts('fetch_reach', 1500, seed=8)
 
 
 def _original(tmp_path, rollouts, storage):
     bag = tmp_path / f'{storage}_intact'
-    bags.write_rollout_bag(bag, SPEC, rollouts, storage)
-    episodes, reports, _ = bags.episodes_from_bags([bag], SPEC)
+    bag_fixtures.write_rollout_bag(bag, SPEC, rollouts, storage)
+    episodes, reports, _ = bag_reader.episodes_from_bags([bag], SPEC)
     assert reports[0].dropped == 0 and len(episodes) == 30
     return bag, {e.first_stamp: e for e in episodes}, reports[0].read
 
@@ -219,14 +219,14 @@ def _exact(episode, originals):
     return False
 
 
-@pytest.mark.parametrize('storage', bags.STORAGES)
+@pytest.mark.parametrize('storage', bag_topics.STORAGES)
 def test_a_truncated_bag_trains_on_what_is_readable(tmp_path, rollouts, storage):
     bag, originals, total = _original(tmp_path, rollouts, storage)
     cut = tmp_path / f'{storage}_cut'
     shutil.copytree(bag, cut)
     data = _storage_file(cut).read_bytes()
     _storage_file(cut).write_bytes(data[:int(len(data) * 0.55)])
-    episodes, reports, assembled = bags.episodes_from_bags([cut], SPEC)
+    episodes, reports, assembled = bag_reader.episodes_from_bags([cut], SPEC)
     report = reports[0]
     assert report.recovered and report.expected == total
     assert 0 < report.dropped < total and report.read + report.dropped == total
@@ -240,7 +240,7 @@ def test_a_truncated_bag_trains_on_what_is_readable(tmp_path, rollouts, storage)
     assert f'{report.dropped} dropped' in proc.stderr and 'truncated' in proc.stderr
 
 
-@pytest.mark.parametrize('storage', bags.STORAGES)
+@pytest.mark.parametrize('storage', bag_topics.STORAGES)
 def test_a_corrupt_bag_trains_on_what_is_readable_and_says_why(tmp_path, rollouts, storage):
     bag, originals, total = _original(tmp_path, rollouts, storage)
     bad = tmp_path / f'{storage}_bad'
@@ -250,7 +250,7 @@ def test_a_corrupt_bag_trains_on_what_is_readable_and_says_why(tmp_path, rollout
     for start in (len(data) // 3, 2 * len(data) // 3):
         data[start:start + 4096] = rng.integers(0, 256, 4096, dtype=np.uint8).tobytes()
     _storage_file(bad).write_bytes(bytes(data))
-    episodes, reports, _ = bags.episodes_from_bags([bad], SPEC)
+    episodes, reports, _ = bag_reader.episodes_from_bags([bad], SPEC)
     report = reports[0]
     assert 0 < report.dropped < total // 5 and report.reasons, report.summary()
     assert len(episodes) >= 20
@@ -262,6 +262,6 @@ def test_a_corrupt_bag_trains_on_what_is_readable_and_says_why(tmp_path, rollout
 def test_a_killed_recorder_bag_without_metadata_is_read(tmp_path, rollouts):
     bag, originals, total = _original(tmp_path, rollouts, 'mcap')
     (bag / 'metadata.yaml').unlink()
-    episodes, reports, _ = bags.episodes_from_bags([bag], SPEC)
+    episodes, reports, _ = bag_reader.episodes_from_bags([bag], SPEC)
     assert len(episodes) == 30 and reports[0].read == total and reports[0].expected is None
     assert 'no metadata.yaml' in reports[0].summary()

@@ -259,3 +259,73 @@ def test_a_late_joined_first_episode_does_not_hold_up_the_ones_behind_it():
     assert [e.steps for e in episodes][:2] == [15, 40] and len(episodes) >= 3
     assert assembler.counts['joined_mid_episode'] == 25
     assert not assembler.counts['lost_transitions']
+
+
+def test_gaps_in_episode_numbers_are_counted_as_missed_episodes():
+    events, expected = make_stream([4, 4, 4])
+    assembler = EpisodeAssembler(S, A)
+    numbers = iter([0, 3, 3, 4])  # episodes 1 and 2 never announced; 3 repeated
+    for kind, stamp, value in events:
+        if kind == 'end':
+            assembler.episode_end(stamp, steps=value, number=next(numbers))
+        elif kind == 'obs':
+            assembler.observation(stamp, value)
+        else:
+            assembler.action(stamp, value)
+    assembler.episode_end(10**12, steps=0, number=next(numbers))
+    assert assembler.counts['missed_episodes'] == 2
+    assert assembler.last_episode == 4 and assembler.report()['last_episode'] == 4
+    assert_episodes(assembler.pop_episodes(), expected)
+    # A restarted learner carries the last number over.
+    restarted = EpisodeAssembler(S, A)
+    restarted.last_episode = 4
+    restarted.episode_end(10**13, steps=0, number=9)
+    assert restarted.counts['missed_episodes'] == 4
+
+
+def test_garbage_episode_end_fields_read_as_absent_not_as_numbers():
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    from dnce_ros.data.episodes import episode_end_values
+
+    def end(**values):
+        return DiagnosticArray(status=[DiagnosticStatus(
+            name='episode', values=[KeyValue(key=k, value=v) for k, v in values.items()])])
+    assert episode_end_values(end(steps='12', episode='3', success='true')) == (
+        12, True, '', 3)
+    for bad in ('-5', '1e9', 'abc', '', '\u0661\u0662', '9' * 40, ' 7'):
+        steps, _, _, number = episode_end_values(end(steps=bad, episode=bad))
+        assert steps is None and number is None, bad
+    assert episode_end_values(DiagnosticArray()) == (None, None, '', None)
+
+
+def test_a_restarted_sim_whose_stamps_start_again_is_joined_afresh():
+    first, expected_first = make_stream([6, 6], seed=1, start=1000)
+    again, expected_again = make_stream([8] * 10, seed=2, start=0)  # a new sim: from 0
+    assembler = EpisodeAssembler(S, A, reorder=10)
+    feed(assembler, first + again)
+    got = assembler.pop_episodes()
+    assert assembler.counts['restarted_streams'] == 1
+    assert_episodes(got[:2], expected_first)
+    # Nothing of the new sim is lost: the late messages that showed the restart are fed
+    # again as its start.
+    assert_episodes(got[2:], expected_again)
+    assert assembler.counts.get('late_observations', 0) == 0
+    assert assembler.counts.get('lost_transitions', 0) == 0
+
+
+def test_a_stray_end_stamped_far_ahead_does_not_stop_the_stream_for_good():
+    events, expected = make_stream([5] * 12, seed=3)
+    assembler = EpisodeAssembler(S, A, reorder=10)
+    feed(assembler, events[:20])
+    # A stray publisher: an observation and an end far in the future, and an absurd end.
+    assembler.observation(10**18, np.zeros(S))
+    assembler.episode_end(10**18, steps=0)
+    assembler.episode_end(10**18 + 1, steps=10**9)
+    feed(assembler, events[20:])
+    got = assembler.pop_episodes()
+    assert assembler.counts['restarted_streams'] == 1 and assembler.counts['bad_ends'] == 1
+    assert assembler.waiting_transitions == 0  # nothing absurd holds the rate limit
+    # Episodes are lost around the stray message (counted), then assembly goes on exactly.
+    assert len(got) >= 8
+    assert_episodes(got[-6:], expected[-6:])

@@ -11,7 +11,7 @@ import pytest
 from builtin_interfaces.msg import Time
 from sensor_msgs.msg import JointState
 
-from dnce_ros.data import bags
+from dnce_ros.data import bag_fixtures, bag_reader, bag_topics
 from training.learner_core import LearnerCore
 from dnce_ros.control.policy import load_actor
 from dnce_ros.control.actor_updates import ActionOutlet, ActorUpdates
@@ -148,7 +148,8 @@ def test_outlet_answers_a_resent_observation_identically_and_holds_while_paused(
 
 def test_train_from_a_bag_on_the_command_line(tmp_path):
     bag = tmp_path / 'bag'
-    bags.write_rollout_bag(bag, SPEC, bags.random_rollouts('fetch_reach', 300, seed=3))
+    bag_fixtures.write_rollout_bag(bag, SPEC,
+                                   bag_fixtures.random_rollouts('fetch_reach', 300, seed=3))
     out = tmp_path / 'run'
     proc = subprocess.run(
         [sys.executable, '-m', 'dnce_ros.cli.main', 'train', '--bag', str(bag), '--out', str(out),
@@ -167,7 +168,7 @@ def test_train_from_a_bag_on_the_command_line(tmp_path):
 
 def test_train_refuses_a_bag_with_too_little_data(tmp_path):
     bag = tmp_path / 'bag'
-    bags.write_rollout_bag(bag, SPEC, bags.random_rollouts('fetch_reach', 100))
+    bag_fixtures.write_rollout_bag(bag, SPEC, bag_fixtures.random_rollouts('fetch_reach', 100))
     proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli.main', 'train', '--bag', str(bag),
                            '--out', str(tmp_path / 'run'), '--quiet'],
                           capture_output=True, text=True, timeout=300)
@@ -175,11 +176,11 @@ def test_train_refuses_a_bag_with_too_little_data(tmp_path):
     assert 'the bags hold 100 transitions, fewer than min_replay=10000' in proc.stderr
 
 
-@pytest.mark.parametrize('storage', bags.STORAGES)
+@pytest.mark.parametrize('storage', bag_topics.STORAGES)
 def test_rollout_bag_reads_back_exactly(tmp_path, storage):
-    rollouts = bags.random_rollouts('fetch_reach', 120, seed=5)
-    bags.write_rollout_bag(tmp_path / 'b', SPEC, rollouts, storage, namespace='/robot_7')
-    episodes, reports, assembled = bags.episodes_from_bags([tmp_path / 'b'], SPEC)
+    rollouts = bag_fixtures.random_rollouts('fetch_reach', 120, seed=5)
+    bag_fixtures.write_rollout_bag(tmp_path / 'b', SPEC, rollouts, storage, namespace='/robot_7')
+    episodes, reports, assembled = bag_reader.episodes_from_bags([tmp_path / 'b'], SPEC)
     assert [e.steps for e in episodes] == [len(a) for _, a, _ in rollouts]
     for episode, (states, actions, _) in zip(episodes, rollouts):
         np.testing.assert_array_equal(episode.states, states)

@@ -22,7 +22,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from dnce_ros.data import bags
+from dnce_ros.data import bag_fixtures, bag_topics
 
 from sim_bridge import wire
 from dnce_ros.orchestration.learn import read_json, read_progress, run_learning
@@ -171,7 +171,7 @@ def test_learner_assembles_exact_episodes_from_duplicates_and_disorder(tmp_path,
     out = tmp_path / 'learner'
     with ProcessGroup() as group:
         learner = group.start('learner_node', {'out_dir': str(out), 'min_replay': 10**6,
-                                               'replay_capacity': 10**6, 'eval_every': 0,
+                                               'replay_capacity': 10**6, 'eval_every': 10**9,
                                                'status_period': 0.2}, env=env, log_dir=tmp_path)
         probe = Probe()
         wait_until(lambda: probe.count_subscribers('observation') >= 1
@@ -218,7 +218,8 @@ def test_learner_assembles_exact_episodes_from_duplicates_and_disorder(tmp_path,
 
 
 def _prefill_bag(path, steps=1200):
-    bags.write_rollout_bag(path, SPEC, bags.random_rollouts('fetch_reach', steps, seed=2))
+    bag_fixtures.write_rollout_bag(path, SPEC,
+                                   bag_fixtures.random_rollouts('fetch_reach', steps, seed=2))
     return path
 
 
@@ -226,7 +227,7 @@ def test_sigkill_during_a_checkpoint_write_keeps_the_last_one_and_restart_resume
     bag = _prefill_bag(tmp_path / 'bag')
     out = tmp_path / 'learner'
     params = {'out_dir': str(out), 'bags': f'[{bag}]', 'min_replay': 1000,
-              'checkpoint_every': 1, 'actor_every': 10**6, 'eval_every': 0,
+              'checkpoint_every': 1, 'actor_every': 10**6, 'eval_every': 10**9,
               'status_period': 0.2, 'device': 'cpu'}
     ckpt, tmp = out / 'checkpoint.safetensors', out / 'checkpoint.safetensors.tmp'
     env = ros_environment()
@@ -250,10 +251,15 @@ def test_sigkill_during_a_checkpoint_write_keeps_the_last_one_and_restart_resume
     assert killed_at >= 1 and 'critic.g_encoder.0.weight' in tensors
     with ProcessGroup() as group:
         restart = {k: v for k, v in params.items() if k != 'bags'}
+        started = time.time()
         learner = group.start('learner_node', {**restart, 'checkpoint_every': 50},
                               env=env, log_dir=tmp_path / 'restart')
-        wait_until(lambda: (read_json(out / 'status.json') or {}).get('updates', 0)
-                   > killed_at, 120.0, group=group, what='updates after the restart')
+        # The killed run's last status.json is still there: wait for the new one's.
+
+        def restarted():
+            status = read_json(out / 'status.json') or {}
+            return status.get('time', 0) > started and status.get('updates', 0) > killed_at
+        wait_until(restarted, 120.0, group=group, what='updates after the restart')
         status = read_json(out / 'status.json')
     assert f'resumed from {ckpt} at update {killed_at}' in learner.log_tail(50)
     assert status['resumed_from']['updates'] == killed_at
@@ -264,7 +270,7 @@ def test_learner_refuses_a_bag_without_a_needed_topic(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     bag = tmp_path / 'partial'
     with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        store = bags.typestore()
+        store = bag_topics.typestore()
         writer.add_connection('/observation', 'sensor_msgs/msg/JointState', typestore=store)
         writer.add_connection('/tf', 'tf2_msgs/msg/TFMessage', typestore=store)
     proc = subprocess.run([sys.executable, '-m', 'dnce_ros.nodes.learner_node', '--ros-args', '-p',

@@ -181,9 +181,13 @@ def test_policy_node_stops_at_start_on_a_bad_checkpoint(tmp_path, checkpoint, re
     proc = subprocess.run([sys.executable, '-m', 'dnce_ros.nodes.policy_node', '--ros-args', '-p',
                            f'checkpoint:={checkpoint}'], env=ros_environment(),
                           capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0
+    assert proc.returncode == 2
+    # One plain line for the terminal, and the same through the ROS logger (rosout, log file).
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and reason in lines[0], proc.stderr
+    plain = [line for line in lines if line.startswith('policy_node: ')]
+    logged = [line for line in lines if '[policy_node]: configure failed: ' in line]
+    assert len(plain) == 1 and reason in plain[0], proc.stderr
+    assert len(logged) == 1 and reason in logged[0] and len(lines) == 2, proc.stderr
 
 
 def test_unknown_task_stops_sim_bridge_with_the_valid_names():
@@ -198,8 +202,15 @@ def test_demo_exits_non_zero_when_a_node_dies(tmp_path):
     proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli.main', 'demo', '--goals', '2',
                            '--checkpoint', str(tmp_path / 'missing.safetensors')],
                           env=ros_environment(), capture_output=True, text=True, timeout=180)
-    assert proc.returncode == 1
-    assert 'policy_node exited with code 2' in proc.stderr
+    # `dnce demo` refuses a missing checkpoint before it starts anything...
+    assert proc.returncode == 2 and 'missing.safetensors does not exist' in proc.stderr
+    # ...and the orchestration below it stops when a node dies (here: policy_node at start).
+    code = ('from dnce_ros.orchestration.demo import run_demo\n'
+            f'run_demo(goals=2, checkpoint={str(tmp_path / "missing.safetensors")!r})')
+    proc = subprocess.run([sys.executable, '-c', code], env=ros_environment(),
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode != 0
+    assert 'ChildDied: policy_node exited with code 2' in proc.stderr, proc.stderr[-2000:]
 
 
 def test_params_file_is_read(tmp_path):

@@ -24,6 +24,9 @@ def test_train_writes_logs_and_a_loadable_checkpoint_then_resumes(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / 'progress.csv')))
     assert [int(r['env_steps']) for r in rows] == [200, 400]
     assert np.isfinite(float(rows[-1]['critic_loss']))
+    # The losses and gradient norms of both networks, for every run (claims issue, Fig. 8).
+    assert all(float(rows[-1][k]) > 0 for k in ('actor_grad_norm', 'critic_grad_norm'))
+    assert np.isfinite(float(rows[-1]['actor_loss']))
     assert (tmp_path / 'success.png').stat().st_size > 1000
     tensors, meta = checkpoint.read(tmp_path / 'checkpoint.safetensors')
     assert meta['task'] == 'fetch_reach' and meta['counters']['env_steps'] == 400
@@ -70,3 +73,18 @@ def test_eval_cli_reports_success_of_the_shipped_checkpoint():
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result['episodes'] == 3 and 0.0 <= result['success'] <= 1.0
+
+
+def test_trainer_and_learner_share_one_run_directory_owner(tmp_path):
+    from training import learner_core, trainer
+    assert trainer.NonFiniteLoss is learner_core.NonFiniteLoss
+    assert trainer.CSV_FIELDS is learner_core.CSV_FIELDS
+    core = learner_core.LearnerCore(TrainConfig(**TINY), tmp_path)
+    core.save_checkpoint()
+    with pytest.raises(learner_core.NonFiniteLoss, match='non-finite loss at update 0'):
+        core.record({'critic_loss': float('nan'), 'actor_loss': 0.1})
+    assert (tmp_path / 'checkpoint.safetensors').exists()
+    assert not list(tmp_path.glob('*.tmp*'))  # every file was renamed into place
+    with pytest.raises(checkpoint.CheckpointError, match='does not exist'):
+        learner_core.LearnerCore(TrainConfig(**TINY), tmp_path / 'none',
+                                 require_checkpoint=True)

@@ -21,7 +21,8 @@ import torch
 from sim_bridge.tasks import TaskSpec
 from training import algorithms, losses, quantities
 from training.config import TrainConfig
-from training.networks import DistributionalCritic, LogAlpha, TanhGaussianActor, TwinCritic
+from training.networks import (AtariTorso, DistributionalCritic, LogAlpha, TanhGaussianActor,
+                               TwinCritic)
 from training.replay import EpisodeReplay
 from training.transitions import sample_with_steps
 
@@ -48,9 +49,21 @@ def frozen(module: torch.nn.Module):
         module.requires_grad_(True)
 
 
+def grad_norm(parameters) -> float:
+    """L2 norm of all gradients of ``parameters`` together (what progress.csv logs)."""
+    grads = [p.grad for p in parameters if p.grad is not None]
+    if not grads:
+        return 0.0
+    return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads))).item()
+
+
 class Agent:
-    def __init__(self, spec: TaskSpec, config: TrainConfig, device: torch.device):
+    def __init__(self, spec: TaskSpec, config: TrainConfig, device: torch.device,
+                 generator: torch.Generator | None = None):
         self.spec, self.config, self.device = spec, config, device
+        # The CPU generator of this agent's sampling noise; None is torch's global one. A run
+        # gives each seed its own, so seeds trained side by side draw what they would alone.
+        self.generator = generator
         self.algo = algorithms.get(config.algo)
         image_shape = getattr(spec, 'image_shape', None)
         self.image_shape = tuple(image_shape) if image_shape else None
@@ -76,7 +89,28 @@ class Agent:
             self.log_alpha = LogAlpha().to(device)
             self.alpha_optimizer = torch.optim.Adam(self.log_alpha.parameters(),
                                                     lr=config.learning_rate)
+        # bf16 (config.precision) applies to the Atari CNNs here; batched state-task updates
+        # take it in training.seed_batch.
+        self.precision = 'fp32'
+        if self.image_shape is not None:
+            from training.seed_batch import resolve_precision
+            self.precision = resolve_precision(config.precision, device)
+            for module in self.modules_to_save().values():
+                for torso in module.modules():
+                    if isinstance(torso, AtariTorso):
+                        torso.bf16 = self.precision == 'bf16'
         self.updates = 0
+
+    def modules_to_save(self) -> dict[str, torch.nn.Module]:
+        """Every module a checkpoint holds: 'actor', 'critic' and ``extra_modules``."""
+        return {'actor': self.actor, 'critic': self.critic, **self.extra_modules()}
+
+    def rng_state(self) -> torch.Tensor:
+        """State of the generator this agent samples from (saved for resume)."""
+        return (self.generator or torch.default_generator).get_state()
+
+    def set_rng_state(self, state: torch.Tensor) -> None:
+        (self.generator or torch.default_generator).set_state(state)
 
     # -- what the trainer and checkpoints need besides actor and critic --------------------
     def extra_modules(self) -> dict[str, torch.nn.Module]:
@@ -102,7 +136,8 @@ class Agent:
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         with torch.no_grad():
             obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
-            action = self.actor.mode(obs_t) if deterministic else self.actor.sample(obs_t)[0]
+            action = (self.actor.mode(obs_t) if deterministic
+                      else self.actor.sample(obs_t, self.generator)[0])
         return action.cpu().numpy()
 
     def to_tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -156,6 +191,7 @@ class Agent:
         critic_loss, metrics = getattr(self, '_critic_' + self.algo.family)(b)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
+        metrics['critic_grad_norm'] = grad_norm(self.critic.parameters())
         self.critic_optimizer.step()
         if self.target_critic is not None:
             # EMA target (rate tau), as optax.incremental_update in the official code.
@@ -203,7 +239,8 @@ class Agent:
         other = rows.roll(-1)  # row i's random goal is row i+1's next state
         random_goal = b['next_goal'][other]
         with torch.no_grad():
-            next_action = self.actor.sample(self.policy_obs(b['next_state'], random_goal))[0]
+            next_action = self.actor.sample(self.policy_obs(b['next_state'], random_goal),
+                                            self.generator)[0]
             next_logits = self.target_critic.diagonal(b['next_state'], next_action, random_goal)
             # w = C'/(1-C') of the smaller twin, = exp(min logit); clipped to [0, 20].
             weight = next_logits.min(-1).values.exp().clamp(max=C_LEARNING_MAX_WEIGHT)
@@ -250,17 +287,19 @@ class Agent:
         cfg = self.config
         goal = b['goal']
         # Random numbers from the CPU generator: CUDA and CPU runs draw the same ones.
-        swap = (torch.rand(goal.shape[0]) < cfg.actor_random_goal_ratio).to(self.device)
-        goal = torch.where(swap[:, None], goal.roll(1, dims=0), goal)
-        action, log_prob = self.actor.sample(self.policy_obs(b['state'], goal))
+        swap = torch.rand(goal.shape[0], generator=self.generator) < cfg.actor_random_goal_ratio
+        goal = torch.where(swap.to(self.device)[:, None], goal.roll(1, dims=0), goal)
+        action, log_prob = self.actor.sample(self.policy_obs(b['state'], goal), self.generator)
         with frozen(self.critic):
             score = self._actor_score(b['state'], action, goal)
         alpha = self.alpha
         actor_loss = losses.goal_conditioned_actor_loss(score, log_prob, alpha)
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
+        norm = grad_norm(self.actor.parameters())
         self.actor_optimizer.step()
-        metrics = {'actor_loss': actor_loss.item(), 'entropy': -log_prob.mean().item()}
+        metrics = {'actor_loss': actor_loss.item(), 'entropy': -log_prob.mean().item(),
+                   'actor_grad_norm': norm}
         if self.log_alpha is not None:
             loss = losses.alpha_loss(self.log_alpha.value, log_prob, TARGET_ENTROPY)
             self.alpha_optimizer.zero_grad(set_to_none=True)

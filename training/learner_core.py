@@ -1,15 +1,20 @@
 """
-The learner without ROS: episodes in, updates at an update-to-data ratio, checkpoints out.
+The one owner of a run directory: replay, agent, counters, checkpoints, progress.csv.
 
-``learner_node`` (live topics and bags) and ``dnce train --bag`` both drive a ``LearnerCore``.
-It keeps the layout of ``dnce train``: ``checkpoint.safetensors`` (networks, optimizers,
-counters and RNG state: enough to resume), ``replay.npz`` and ``progress.csv`` (the same
-columns), plus ``actor.safetensors``, the actor alone, which is what policy nodes load. Every
-file is written under a temporary name and renamed, so a reader, or a restart after SIGKILL,
-only ever sees a complete file.
+``dnce train`` (``training.trainer``, one ``LearnerCore`` per seed), ``learner_node`` (live
+topics and bags) and ``dnce train --bag`` all drive a ``LearnerCore``, so every run directory
+has one layout, one resume path, one progress.csv writer and one stop on a non-finite loss:
 
-Updates: after ``min_replay`` transitions, ``updates_per_env_step`` updates per transition
-ingested (``target_updates``), the ratio of ``dnce train``.
+- ``checkpoint.safetensors``: networks, optimizers, counters and RNG states (enough to resume);
+- ``replay.npz``: the replay, for resume (never committed);
+- ``progress.csv``: one row per evaluation, columns ``CSV_FIELDS``;
+- ``actor.safetensors``: the actor alone, what policy nodes load (``save_actor``).
+
+Every file is written under a temporary name, flushed to disk and renamed, so a reader, or a
+restart after SIGKILL, only ever sees a complete file.
+
+Updates (``target_updates``): after ``min_replay`` transitions, ``updates_per_env_step`` per
+transition ingested.
 """
 from __future__ import annotations
 
@@ -17,6 +22,8 @@ import csv
 import math
 import os
 import time
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -27,42 +34,95 @@ from training import checkpoint
 from training.agent import Agent, pick_device
 from training.config import TrainConfig
 from training.replay import EpisodeReplay
-from training.trainer import CSV_FIELDS  # the columns of dnce train's progress.csv
 
 CHECKPOINT = 'checkpoint.safetensors'
 ACTOR = 'actor.safetensors'
 REPLAY = 'replay.npz'
 PROGRESS = 'progress.csv'
 
+# Evaluation, then the metrics of the last update (a column an algorithm does not report is
+# left empty). The losses and gradient norms of actor and critic are what the claims issue's
+# Fig. 8 experiment reads.
+CSV_FIELDS = ('env_steps', 'updates', 'wall_s', 'eval_success', 'eval_steps_to_goal',
+              'eval_final_distance', 'critic_loss', 'actor_loss', 'critic_grad_norm',
+              'actor_grad_norm', 'critic_accuracy', 'entropy', 'consistency_loss', 'td_weight',
+              'alpha')
+METRIC_FIELDS = CSV_FIELDS[6:]
+_INTEGER_FIELDS = ('env_steps', 'updates')
+
 
 class NonFiniteLoss(RuntimeError):
-    pass
+    """An update produced a non-finite loss or gradient; the last checkpoint is kept."""
 
 
-def make_agent(spec, config: TrainConfig, device):
-    """Build the agent of ``config.algo`` (through the trainer's factory when there is one)."""
-    from training import agent as agent_module
-    factory = getattr(agent_module, 'make_agent', None)
-    return factory(spec, config, device) if factory is not None else Agent(spec, config, device)
+def _parse_cell(key: str, value: str | None):
+    if value in (None, ''):
+        return float('nan')  # a column this run's algorithm does not report
+    return int(float(value)) if key in _INTEGER_FIELDS else float(value)
+
+
+def read_progress(path: str | Path) -> list[dict]:
+    """Rows of a progress.csv (columns of older runs that are no longer written dropped)."""
+    with open(path, newline='') as f:
+        return [{k: _parse_cell(k, v) for k, v in row.items() if k in CSV_FIELDS}
+                for row in csv.DictReader(f)]
+
+
+def write_progress(path: str | Path, rows: list[dict]) -> None:
+    """Write ``rows`` as a progress.csv atomically (temporary file, fsync, rename)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + '.tmp')
+    with open(tmp, 'w', newline='') as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction='ignore')
+        writer.writeheader()
+        writer.writerows(rows)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_replay(path: str | Path, replay: EpisodeReplay) -> None:
+    """Write the replay as .npz atomically (temporary file, fsync, rename)."""
+    path = Path(path)
+    tmp = path.with_name(path.stem + '.tmp.npz')
+    np.savez(tmp, **replay.state_dict())
+    with open(tmp, 'rb') as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 class LearnerCore:
-    """Replay + agent + counters, with atomic checkpoints and resume."""
+    """
+    Replay + agent + counters of one seed, with atomic checkpoints and resume.
+
+    ``resume``: continue from ``out_dir`` when it holds a checkpoint; ``require_checkpoint``
+    makes a missing checkpoint an error (``dnce train --resume``) instead of a fresh start.
+    """
 
     def __init__(self, config: TrainConfig, out_dir: str | Path, device: str | None = None,
                  resume: bool = True, save_replay: bool = True, torch_threads: int = 0,
-                 log=print):
+                 log=print, require_checkpoint: bool = False):
         if torch_threads > 0:
             torch.set_num_threads(torch_threads)
         self.config, self.out_dir, self.log = config, Path(out_dir), log
+        if require_checkpoint and not (self.out_dir / CHECKPOINT).exists():
+            raise checkpoint.CheckpointError(
+                f'checkpoint {self.out_dir / CHECKPOINT} does not exist: nothing to resume '
+                f'(run without --resume to start afresh)')
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.save_replay = save_replay
         self.spec = tasks.get_spec(config.task)
+        # Networks are initialised from the global generator seeded here; sampling noise
+        # comes from the agent's own generator, so seeds trained in one process (one core
+        # per seed in turn) draw exactly what each would draw alone.
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
-        self.agent = make_agent(self.spec, config, pick_device(device))
+        generator = torch.Generator().manual_seed(config.seed)
+        self.agent = Agent(self.spec, config, pick_device(device), generator)
+        # Image states as uint8: 4x less memory than float32 for 64x64x3 frames.
         self.replay = EpisodeReplay(self.spec.state_dim, self.spec.action_dim,
-                                    config.replay_capacity)
+                                    config.replay_capacity,
+                                    np.uint8 if self.spec.is_image else np.float32)
         self.counters = {'env_steps': 0, 'updates': 0, 'wall_s': 0.0, 'episodes': 0}
         self.rows: list[dict] = []
         self.metrics: dict[str, float] = {}
@@ -84,12 +144,20 @@ class LearnerCore:
     def wall_s(self) -> float:
         return 0.0 if self._clock is None else time.perf_counter() - self._clock
 
-    def add_episode(self, states: np.ndarray, actions: np.ndarray) -> None:
+    def add_episode(self, states: np.ndarray, actions: np.ndarray,
+                    count_steps: bool = True) -> None:
+        """
+        Add a whole episode to the replay.
+
+        ``count_steps`` adds its steps and the episode to the counters; ``dnce train``, which
+        counts every step it takes (partial episodes included), passes False.
+        """
         self.start_clock()
-        self.replay.add_episode(np.asarray(states, dtype=np.float32),
+        self.replay.add_episode(np.asarray(states, dtype=self.replay.states.dtype),
                                 np.asarray(actions, dtype=np.float32))
-        self.counters['env_steps'] += len(actions)
-        self.counters['episodes'] += 1
+        if count_steps:
+            self.counters['env_steps'] += len(actions)
+            self.counters['episodes'] += 1
 
     @property
     def env_steps(self) -> int:
@@ -113,13 +181,14 @@ class LearnerCore:
 
     # -- learning -------------------------------------------------------------------------
     def sample_batch(self) -> dict[str, np.ndarray]:
-        sampler = getattr(self.agent, 'sample_batch', None)
-        if sampler is not None:
-            return sampler(self.replay, self.rng)
-        return self.replay.sample(self.config.batch_size, self.config.gamma, self.rng)
+        return self.agent.sample_batch(self.replay, self.rng)
 
     def update(self) -> dict[str, float]:
-        metrics = self.agent.update(self.sample_batch())
+        """One update of the agent on a fresh batch; NonFiniteLoss if it diverged."""
+        return self.record(self.agent.update(self.sample_batch()))
+
+    def record(self, metrics: dict[str, float]) -> dict[str, float]:
+        """Keep the metrics of an update made elsewhere (seed batching), or stop on NaN."""
         if not all(math.isfinite(v) for v in metrics.values()):
             raise NonFiniteLoss(f'non-finite loss at update {self.agent.updates}: {metrics}; '
                                 f'the last finite checkpoint is kept in '
@@ -148,26 +217,21 @@ class LearnerCore:
     def save_checkpoint(self) -> Path:
         """Write replay then networks + optimizers + counters, each atomically."""
         meta = self._metadata()
-        meta.update(rng=self.rng.bit_generator.state, torch_rng=torch.get_rng_state().tolist(),
+        meta.update(rng=self.rng.bit_generator.state,
+                    torch_rng=self.agent.rng_state().tolist(),
                     replay_transitions=self.replay.num_transitions)
         if self.save_replay:
-            tmp = self.out_dir / 'replay.tmp.npz'
-            np.savez(tmp, **self.replay.state_dict())
-            with open(tmp, 'rb') as f:
-                os.fsync(f.fileno())
-            os.replace(tmp, self.out_dir / REPLAY)
+            save_replay(self.out_dir / REPLAY, self.replay)
         path = self.out_dir / CHECKPOINT
-        checkpoint.save(path, self._modules(), self._optimizers(), meta)
+        checkpoint.save(path, self.modules(), self.optimizers(), meta)
         return path
 
-    def _modules(self) -> dict:
-        extra = getattr(self.agent, 'extra_modules', dict)()
-        return {'actor': self.agent.actor, 'critic': self.agent.critic, **extra}
+    def modules(self) -> dict[str, torch.nn.Module]:
+        return self.agent.modules_to_save()
 
-    def _optimizers(self) -> dict:
-        extra = getattr(self.agent, 'extra_optimizers', dict)()
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {'actor': self.agent.actor_optimizer, 'critic': self.agent.critic_optimizer,
-                **extra}
+                **self.agent.extra_optimizers()}
 
     def _resume(self) -> None:
         path = self.out_dir / CHECKPOINT
@@ -175,24 +239,24 @@ class LearnerCore:
         if meta.get('task') not in (None, self.spec.name):
             raise checkpoint.CheckpointError(
                 f'{path} was trained on task {meta["task"]!r}, not {self.spec.name!r}')
-        checkpoint.load_into(tensors, self._modules(), self._optimizers())
+        checkpoint.load_into(tensors, self.modules(), self.optimizers())
         self.counters.update(meta.get('counters', {}))
         if 'rng' in meta:
             self.rng.bit_generator.state = meta['rng']
         if 'torch_rng' in meta:
-            torch.set_rng_state(torch.tensor(meta['torch_rng'], dtype=torch.uint8))
+            self.agent.set_rng_state(torch.tensor(meta['torch_rng'], dtype=torch.uint8))
         replay_path = self.out_dir / REPLAY
         if replay_path.exists():
             try:
                 with np.load(replay_path, allow_pickle=False) as saved:
                     self.replay.load_state_dict(saved)
-            except (OSError, ValueError, KeyError) as exc:
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile,
+                    zlib.error) as exc:  # truncated or corrupt: the checkpoint still resumes
                 self.log(f'replay {replay_path} not loaded ({exc}); continuing with an empty '
                          f'replay')
         progress = self.out_dir / PROGRESS
         if progress.exists():
-            with open(progress) as f:
-                self.rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+            self.rows = read_progress(progress)
         self.resumed_from = {'path': str(path), **self.counters,
                              'replay_transitions': self.replay.num_transitions}
 
@@ -201,7 +265,7 @@ class LearnerCore:
         return self.config.eval_every > 0 and self.counters['env_steps'] >= self.next_eval
 
     def evaluate(self) -> dict:
-        """Evaluate the policy mode as ``dnce train`` does; append a row to progress.csv."""
+        """Evaluate the policy mode (``training.evaluation``); append a row to progress.csv."""
         from training.evaluation import evaluate
         every = max(int(self.config.eval_every), 1)
         self.next_eval = (self.counters['env_steps'] // every + 1) * every
@@ -209,16 +273,12 @@ class LearnerCore:
             self._eval_env = tasks.make(self.config.task)
         result = evaluate(self._eval_env, lambda o: self.agent.act(o, deterministic=True),
                           self.config.eval_episodes, seed=10_000_019 + self.config.seed)
+        self.counters['updates'] = self.agent.updates
         row = {'env_steps': self.counters['env_steps'], 'updates': self.agent.updates,
                'wall_s': round(self.wall_s(), 1), 'eval_success': result['success'],
                'eval_steps_to_goal': result['steps_to_goal'],
                'eval_final_distance': result['final_distance'],
-               **{k: self.metrics.get(k, float('nan')) for k in CSV_FIELDS[6:]}}
+               **{k: self.metrics.get(k, float('nan')) for k in METRIC_FIELDS}}
         self.rows.append(row)
-        tmp = self.out_dir / (PROGRESS + '.tmp')
-        with open(tmp, 'w', newline='') as f:
-            writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-            writer.writeheader()
-            writer.writerows(self.rows)
-        os.replace(tmp, self.out_dir / PROGRESS)
+        write_progress(self.out_dir / PROGRESS, self.rows)
         return row

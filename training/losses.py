@@ -25,11 +25,14 @@ def dnce_critic_loss(own_bin_logits: torch.Tensor) -> torch.Tensor:
     negative term is averaged over the B-1 negatives so that the two expectations of Eq. 3
     carry equal weight, which makes the Bayes optimum exactly Eq. 4 / Eq. 11:
     exp(logit) = p(s_{t+H} = g | s, a) / p(g), with no (B-1) factor.
+
+    Leading dimensions (seeds trained side by side, ``training.seed_batch``) give one loss
+    each.
     """
-    batch = own_bin_logits.shape[0]
-    positive = F.softplus(-own_bin_logits.diagonal())  # -log C
-    negative = (F.softplus(own_bin_logits) * _off_diagonal(batch, own_bin_logits)).sum(1)
-    return (positive + negative / (batch - 1)).mean()  # -log(1-C), averaged over negatives
+    batch = own_bin_logits.shape[-1]
+    positive = F.softplus(-own_bin_logits.diagonal(dim1=-2, dim2=-1))  # -log C
+    negative = (F.softplus(own_bin_logits) * _off_diagonal(batch, own_bin_logits)).sum(-1)
+    return (positive + negative / (batch - 1)).mean(-1)  # -log(1-C), averaged over negatives
 
 
 def temporal_consistency_loss(logits: torch.Tensor, target_log_ratio: torch.Tensor,
@@ -58,9 +61,13 @@ def cnce_critic_loss(logits: torch.Tensor) -> torch.Tensor:
 
     Unlike ``dnce_critic_loss`` the negatives are not re-weighted, so the optimum is
     exp(logit) = p(s+ = g | s, a) / ((B-1) p(g)): a constant shift that the actor ignores.
+    Leading dimensions (seeds side by side) give one loss each.
     """
-    labels = torch.eye(logits.shape[0], dtype=logits.dtype, device=logits.device)
-    return F.binary_cross_entropy_with_logits(logits, labels)
+    labels = torch.eye(logits.shape[-1], dtype=logits.dtype, device=logits.device)
+    if logits.dim() == 2:
+        return F.binary_cross_entropy_with_logits(logits, labels)
+    return F.binary_cross_entropy_with_logits(logits, labels.expand_as(logits),
+                                              reduction='none').mean((-2, -1))
 
 
 def ensemble_critic_loss(pairwise_logits: torch.Tensor) -> torch.Tensor:
@@ -117,9 +124,10 @@ def goal_conditioned_actor_loss(score: torch.Tensor, log_prob: torch.Tensor,
     For the NCE family ``score`` is log Q. The paper's Alg. 1 maximises Q (Eq. 12) itself; we
     maximise log Q, which has the same maximiser for every (s, g), does not let easy goals
     with huge Q dominate the batch, and for h = 1 is exactly the contrastive NCE actor loss
-    (alpha log pi - logit). Distance methods pass minus their distance.
+    (alpha log pi - logit). Distance methods pass minus their distance. Leading dimensions
+    (seeds side by side) give one loss each.
     """
-    return (alpha * log_prob - score).mean()
+    return (alpha * log_prob - score).mean(-1)
 
 
 def alpha_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor,

@@ -37,10 +37,14 @@ class AtariTorso(nn.Module):
             nn.Flatten())
         with torch.no_grad():
             self.out_dim = self.convs(torch.zeros(1, channels, height, width)).shape[1]
+        # True: the convolutions run in bfloat16 (their GEMMs are large enough for AMX and
+        # tensor cores); weights stay fp32 and the features come out fp32.
+        self.bf16 = False
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = images.reshape(-1, *self.image_shape).permute(0, 3, 1, 2)
-        return self.convs(x.float() / 255.0)
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            return self.convs(x.float() / 255.0).float()
 
 
 class DistributionalCritic(nn.Module):
@@ -155,6 +159,18 @@ class TwinCritic(nn.Module):
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
+def squashed_gaussian(mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor):
+    """tanh(mean + std * noise) and its log-probability (with the tanh Jacobian), last axis."""
+    std = log_std.exp()
+    pre_tanh = mean + std * noise
+    action = torch.tanh(pre_tanh)
+    gauss_log_prob = (-0.5 * ((pre_tanh - mean) / std) ** 2 - log_std
+                      - 0.5 * math.log(2 * math.pi)).sum(-1)
+    # log(1 - tanh(x)^2) written stably as 2 (log 2 - x - softplus(-2x)).
+    log_det = (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
+    return action, gauss_log_prob - log_det
+
+
 class TanhGaussianActor(nn.Module):
     """
     SAC policy pi(a | s, g): a Gaussian squashed by tanh into the [-1, 1] action box.
@@ -188,19 +204,12 @@ class TanhGaussianActor(nn.Module):
         log_std = self.log_std(features).clamp(LOG_STD_MIN, LOG_STD_MAX)
         return self.mean(features), log_std
 
-    def sample(self, obs):
+    def sample(self, obs, generator: torch.Generator | None = None):
         """Reparameterised action and its log-probability (with the tanh Jacobian)."""
         mean, log_std = self.distribution(obs)
-        std = log_std.exp()
-        # Noise from the CPU generator, so a CUDA run draws the same numbers as a CPU run.
-        noise = torch.randn(mean.shape, dtype=mean.dtype).to(mean.device)
-        pre_tanh = mean + std * noise
-        action = torch.tanh(pre_tanh)
-        gauss_log_prob = (-0.5 * ((pre_tanh - mean) / std) ** 2 - log_std
-                          - 0.5 * math.log(2 * math.pi)).sum(-1)
-        # log(1 - tanh(x)^2) written stably as 2 (log 2 - x - softplus(-2x)).
-        log_det = (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
-        return action, gauss_log_prob - log_det
+        # Noise from a CPU generator, so a CUDA run draws the same numbers as a CPU run.
+        noise = torch.randn(mean.shape, dtype=mean.dtype, generator=generator).to(mean.device)
+        return squashed_gaussian(mean, log_std, noise)
 
     def mode(self, obs):
         return torch.tanh(self.distribution(obs)[0])

@@ -128,3 +128,68 @@ def consistency_target(future_logits: torch.Tensor, own_bins: torch.Tensor,
     log_w = consistency_log_weights(own_bins, steps, future_logits.shape[-1], gamma,
                                     future_logits.dtype)
     return torch.logsumexp(future_logits + log_w, dim=-1)
+
+
+# -- exact values of the toy MDPs (paper Fig. 1, Props. 1 and 2) ---------------------------
+# Closed forms of the paper's text; test_experiments checks them against the transition
+# tables of sim_bridge.toy (value iteration and first-visit sums).
+
+def trap_mc_distances(p: float) -> tuple[float, float]:
+    """MC distance (Eq. 1) d(1, a1, 4) and d(1, a2, 4) on toy_trap: 1 and 2 for every p > 0."""
+    return (1.0 if p > 0 else math.inf), 2.0
+
+
+def trap_optimal_q(p: float, gamma: float) -> tuple[float, float]:
+    """Optimal Q(1, a1, 4) = -(1 - gamma p)/(1 - gamma) and Q(1, a2, 4) = -(1 + gamma)."""
+    return -(1.0 - gamma * p) / (1.0 - gamma), -(1.0 + gamma)
+
+
+def trap_regret(p: float, gamma: float) -> float:
+    """Q(1, a2, 4) - Q(1, a1, 4) = gamma (gamma - p) / (1 - gamma): what picking a1 costs."""
+    return gamma * (gamma - p) / (1.0 - gamma)
+
+
+def chain_mc_distances(p: float) -> dict[str, float]:
+    """Prop. 2 on toy_chain: d(1,2) = d(2,6) = 1 and d(1,6) = (2p^2 + 3(1-p)) / (p^2 + 1-p)."""
+    return {'d12': 1.0, 'd26': 1.0,
+            'd16': (2 * p ** 2 + 3 * (1 - p)) / (p ** 2 + (1 - p))}
+
+
+def exact_eq6(chain, start: int, goal: int, bins: int, gamma: float,
+              horizon: int = 3000, first_visit: bool = False):
+    """
+    Eq. 6 of the Bayes-optimal critic of an uncontrolled chain, as a numpy array over bins.
+
+    w_k = P^k[s, g] / p(g) for k < h and the catch-all's Eq. 11 geometric tail; p(g) cancels
+    in the normalisation. Infinite episodes (the paper's Geom(gamma) relabelling). With
+    ``first_visit`` episodes end at the goal, so only its first visit can be a relabelled goal.
+    """
+    import numpy as np
+    chain = np.asarray(chain, dtype=np.float64)
+    row = np.zeros(len(chain))
+    row[start] = 1.0
+    hits = np.zeros(horizon + 1)
+    for k in range(1, horizon + 1):
+        row = row @ chain
+        hits[k] = row[goal]
+        if first_visit:
+            row[goal] = 0.0
+    w = np.zeros(bins)
+    w[:bins - 1] = hits[1:bins]
+    tail = np.arange(bins, horizon + 1)
+    w[-1] = ((1 - gamma) * gamma ** (tail - bins) * hits[tail]).sum()
+    prior = horizon_prior(bins, gamma, torch.float64).numpy()
+    weighted = w * prior
+    return weighted / weighted.sum()
+
+
+def chain_eq6_distances(p: float, gamma: float, bins: int,
+                        first_visit: bool = False) -> dict[str, float]:
+    """Mean of the exact Eq. 6 (catch-all counted as h steps) for the pairs of Prop. 2."""
+    import numpy as np
+
+    from sim_bridge.toy import ChainTask
+    chain = ChainTask.build_transitions(p)[:, 0, :]
+    steps = np.arange(1, bins + 1)
+    return {name: float(exact_eq6(chain, s, g, bins, gamma, first_visit=first_visit) @ steps)
+            for name, (s, g) in (('d12', (0, 1)), ('d26', (1, 5)), ('d16', (0, 5)))}

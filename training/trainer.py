@@ -1,61 +1,33 @@
 """
 ``dnce train``: collect with parallel actors, relabel, update, evaluate, checkpoint.
 
-Outputs in ``out_dir``: ``checkpoint.safetensors`` (latest), ``replay.npz`` (for --resume),
-``progress.csv`` (one row per evaluation) and ``success.png``.
+Each seed's run directory is owned by a ``training.learner_core.LearnerCore`` (the layout,
+resume, progress.csv and the stop on a non-finite loss are the learner node's too):
+``checkpoint.safetensors`` (latest), ``replay.npz`` (for --resume), ``progress.csv`` (one row
+per evaluation), plus ``success.png`` and ``summary.json`` written here.
+
+``train_seeds`` trains K seeds in one process: each has its own networks, optimizer state,
+replay, envs and random streams and writes ``OUT/seed_<k>/`` exactly as ``train`` writes a
+single run; their updates are batched into shared kernels (``training.seed_batch``) where the
+algorithm allows, so seed k of a batched run follows the single run of seed k.
 """
 from __future__ import annotations
 
-import csv
+import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from sim_bridge import tasks
-from training import checkpoint
-from training.agent import Agent, pick_device
+from training import seed_batch
+from training.agent import pick_device
 from training.config import TrainConfig
-from training.evaluation import evaluate
-from training.replay import EpisodeReplay
+from training.learner_core import CSV_FIELDS, LearnerCore, NonFiniteLoss
 
-CSV_FIELDS = ('env_steps', 'updates', 'wall_s', 'eval_success', 'eval_steps_to_goal',
-              'eval_final_distance', 'critic_loss', 'actor_loss', 'critic_accuracy', 'entropy',
-              'consistency_loss', 'td_weight', 'alpha')
-
-
-class NonFiniteLoss(RuntimeError):
-    pass
-
-
-def _save(out_dir: Path, agent: Agent, replay: EpisodeReplay, counters: dict,
-          rng: np.random.Generator) -> None:
-    checkpoint.save(out_dir / 'checkpoint.safetensors', _modules(agent), _optimizers(agent),
-                    {'config': agent.config.to_dict(), 'task': agent.spec.name,
-                     'counters': counters, 'rng': rng.bit_generator.state,
-                     'torch_rng': torch.get_rng_state().tolist()})
-    tmp = out_dir / 'replay.tmp.npz'
-    np.savez(tmp, **replay.state_dict())
-    tmp.replace(out_dir / 'replay.npz')
-
-
-def _parse_cell(key: str, value: str | None):
-    if value in (None, ''):
-        return float('nan')  # a column this run's algorithm does not report
-    return int(float(value)) if key in ('env_steps', 'updates') else float(value)
-
-
-def _modules(agent: Agent) -> dict:
-    return {'actor': agent.actor, 'critic': agent.critic, **agent.extra_modules()}
-
-
-def _optimizers(agent: Agent) -> dict:
-    return {'actor': agent.actor_optimizer, 'critic': agent.critic_optimizer,
-            **agent.extra_optimizers()}
+__all__ = ['CSV_FIELDS', 'NonFiniteLoss', 'train', 'train_seeds']
 
 
 def _plot(out_dir: Path, rows: list[dict]) -> None:
@@ -73,95 +45,156 @@ def _plot(out_dir: Path, rows: list[dict]) -> None:
     plt.close(fig)
 
 
+class _SeedRun:
+    """One seed: its LearnerCore (run directory) and the episodes its envs are collecting."""
+
+    def __init__(self, config: TrainConfig, out_dir: Path, resume: bool, device):
+        self.config = config
+        self.core = LearnerCore(config, out_dir, device, resume=resume,
+                                require_checkpoint=resume)
+        self.spec = self.core.spec
+        self.counters = self.core.counters
+        self.envs = [tasks.make(config.task) for _ in range(config.num_envs)]
+        # Fresh episodes after a resume: partial episodes are not part of the checkpoint.
+        episode_seed = config.seed * 100_003 + self.counters['episodes']
+        self.obs = np.stack([env.reset(seed=episode_seed + i)[0]
+                             for i, env in enumerate(self.envs)])
+        self.counters['episodes'] += len(self.envs)
+        self.states = [[self.spec.state_from_obs(o)] for o in self.obs]
+        self.actions: list[list] = [[] for _ in self.envs]
+
+    def collect(self) -> None:
+        """One step of every env with the stochastic policy; whole episodes go to replay."""
+        actions = self.core.agent.act(self.obs, deterministic=False)
+        for i, env in enumerate(self.envs):
+            next_obs, _, terminated, truncated, _ = env.step(actions[i])
+            self.actions[i].append(actions[i])
+            self.states[i].append(self.spec.state_from_obs(next_obs))
+            if terminated or truncated:
+                self.core.add_episode(np.array(self.states[i]), np.array(self.actions[i]),
+                                      count_steps=False)
+                seed = self.config.seed * 100_003 + self.counters['episodes']
+                next_obs, _ = env.reset(seed=seed)
+                self.counters['episodes'] += 1
+                self.states[i], self.actions[i] = [self.spec.state_from_obs(next_obs)], []
+            self.obs[i] = next_obs
+        self.counters['env_steps'] += len(self.envs)
+
+    @property
+    def ready(self) -> bool:
+        return self.core.replay.num_transitions >= self.config.min_replay
+
+    def summary(self) -> dict:
+        core, rows = self.core, self.core.rows
+        return {'task': self.config.task, 'algo': self.config.algo, 'seed': self.config.seed,
+                'env_steps': self.counters['env_steps'], 'updates': core.updates,
+                'wall_s': round(core.wall_s(), 1),
+                'final_success': rows[-1]['eval_success'] if rows else float('nan'),
+                'best_success': max((r['eval_success'] for r in rows), default=float('nan')),
+                'device': str(core.agent.device)}
+
+
 def train(config: TrainConfig, out_dir: str | Path, resume: bool = False,
           device: str | None = None, progress: bool = True) -> dict:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
-    spec = tasks.get_spec(config.task)
-    agent = Agent(spec, config, pick_device(device))
-    replay = EpisodeReplay(spec.state_dim, spec.action_dim, config.replay_capacity,
-                           np.uint8 if spec.is_image else np.float32)
-    counters = {'env_steps': 0, 'updates': 0, 'wall_s': 0.0, 'episodes': 0}
-    rows: list[dict] = []
-    if resume:
-        tensors, meta = checkpoint.read(out_dir / 'checkpoint.safetensors')
-        checkpoint.load_into(tensors, _modules(agent), _optimizers(agent))
-        counters = meta['counters']
-        rng.bit_generator.state = meta['rng']
-        torch.set_rng_state(torch.tensor(meta['torch_rng'], dtype=torch.uint8))
-        with np.load(out_dir / 'replay.npz', allow_pickle=False) as saved:
-            replay.load_state_dict(saved)
-        if (out_dir / 'progress.csv').exists():
-            with open(out_dir / 'progress.csv') as f:
-                rows = [{k: _parse_cell(k, v) for k, v in r.items()} for r in csv.DictReader(f)]
-    agent.updates = counters['updates']
+    """Train one seed (``config.seed``) into ``out_dir``; return its summary."""
+    return _train([config], [Path(out_dir)], resume, device, progress)[0]
 
-    envs = [tasks.make(config.task) for _ in range(config.num_envs)]
-    eval_env = tasks.make(config.task)
-    # Fresh episodes after a resume: partial episodes are not part of the checkpoint.
-    episode_seed = config.seed * 100_003 + counters['episodes']
-    obs = np.stack([env.reset(seed=episode_seed + i)[0] for i, env in enumerate(envs)])
-    counters['episodes'] += len(envs)
-    traj_states = [[spec.state_from_obs(o)] for o in obs]
-    traj_actions: list[list] = [[] for _ in envs]
 
-    start = time.perf_counter() - counters['wall_s']
-    metrics: dict[str, float] = {}
-    update_credit = 0.0
-    next_eval = (counters['env_steps'] // config.eval_every + 1) * config.eval_every
-    bar = tqdm(total=config.total_env_steps, initial=counters['env_steps'], disable=not progress,
-               unit='step', desc=f'{config.algo} {config.task}', mininterval=2.0)
-    while counters['env_steps'] < config.total_env_steps:
-        actions = agent.act(obs, deterministic=False)
-        for i, env in enumerate(envs):
-            next_obs, _, terminated, truncated, _ = env.step(actions[i])
-            traj_actions[i].append(actions[i])
-            traj_states[i].append(spec.state_from_obs(next_obs))
-            if terminated or truncated:
-                replay.add_episode(np.array(traj_states[i]), np.array(traj_actions[i]))
-                next_obs, _ = env.reset(seed=config.seed * 100_003 + counters['episodes'])
-                counters['episodes'] += 1
-                traj_states[i], traj_actions[i] = [spec.state_from_obs(next_obs)], []
-            obs[i] = next_obs
-        counters['env_steps'] += len(envs)
-        bar.update(len(envs))
+def seed_dir(out_dir: str | Path, seed: int) -> Path:
+    return Path(out_dir) / f'seed_{seed}'
 
-        if replay.num_transitions >= config.min_replay:
-            update_credit += len(envs) * config.updates_per_env_step
-            while update_credit >= 1.0:
-                metrics = agent.update(agent.sample_batch(replay, rng))
-                update_credit -= 1.0
-                if not all(math.isfinite(v) for v in metrics.values()):
-                    raise NonFiniteLoss(
-                        f'non-finite loss at update {agent.updates}: {metrics}; the last finite '
-                        f'checkpoint is kept in {out_dir / "checkpoint.safetensors"}')
 
-        if counters['env_steps'] >= next_eval or counters['env_steps'] >= config.total_env_steps:
-            next_eval += config.eval_every
-            result = evaluate(eval_env, lambda o: agent.act(o, deterministic=True),
-                              config.eval_episodes, seed=10_000_019 + config.seed)
-            counters['updates'] = agent.updates
-            counters['wall_s'] = time.perf_counter() - start
-            row = {'env_steps': counters['env_steps'], 'updates': agent.updates,
-                   'wall_s': round(counters['wall_s'], 1), 'eval_success': result['success'],
-                   'eval_steps_to_goal': result['steps_to_goal'],
-                   'eval_final_distance': result['final_distance'],
-                   **{k: metrics.get(k, float('nan')) for k in CSV_FIELDS[6:]}}
-            rows.append(row)
-            with open(out_dir / 'progress.csv', 'w', newline='') as f:
-                writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-                writer.writeheader()
-                writer.writerows(rows)
-            _save(out_dir, agent, replay, counters, rng)
-            bar.set_postfix(success=f'{result["success"]:.2f}',
-                            loss=f'{metrics.get("critic_loss", float("nan")):.3f}')
-    bar.close()
-    _plot(out_dir, rows)
-    summary = {'task': config.task, 'algo': config.algo, 'seed': config.seed,
-               'env_steps': counters['env_steps'], 'updates': agent.updates,
-               'wall_s': round(counters['wall_s'], 1), 'final_success': rows[-1]['eval_success'],
-               'best_success': max(r['eval_success'] for r in rows), 'device': str(agent.device)}
-    (out_dir / 'summary.json').write_text(json.dumps(summary, indent=2))
+def train_seeds(config: TrainConfig, seeds, out_dir: str | Path, resume: bool = False,
+                device: str | None = None, progress: bool = True) -> dict:
+    """
+    Train ``config`` once per seed in one process, into ``OUT/seed_<k>/``.
+
+    Refuses duplicate seeds, and more seeds than memory holds (naming the most that fit).
+    Returns ``{'seeds': [...], 'runs': [summary per seed], 'wall_s', 'batched', 'precision'}``
+    and writes it to ``OUT/summary.json``.
+    """
+    seeds = seed_batch.check_seeds(seeds)
+    dev = pick_device(device)
+    seed_batch.check_memory(config, tasks.get_spec(config.task), len(seeds), dev)
+    configs = [dataclasses.replace(config, seed=s) for s in seeds]
+    start = time.perf_counter()
+    runs = _train(configs, [seed_dir(out_dir, s) for s in seeds], resume, device, progress)
+    summary = {'seeds': seeds, 'task': config.task, 'algo': config.algo,
+               'wall_s': round(time.perf_counter() - start, 1),
+               'final_success': [r['final_success'] for r in runs],
+               'batched': runs[0]['batched'], 'precision': runs[0]['precision'], 'runs': runs}
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    (Path(out_dir) / 'summary.json').write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _engine(runs: list[_SeedRun], precision: str):
+    """Return the batched update of these seeds, or None: each agent updates on its own."""
+    config, spec = runs[0].config, runs[0].spec
+    if seed_batch.unsupported_reason(config, spec) is not None:
+        return None
+    if len(runs) == 1 and precision == 'fp32':
+        return None  # one fp32 seed: the agent's own update is the reference algorithm
+    return seed_batch.SeedBatch([r.core.agent for r in runs], precision)
+
+
+def _train(configs: list[TrainConfig], out_dirs: list[Path], resume: bool, device,
+           progress: bool) -> list[dict]:
+    config = configs[0]
+    runs = [_SeedRun(c, d, resume, device) for c, d in zip(configs, out_dirs)]
+    precision = seed_batch.resolve_precision(getattr(config, 'precision', 'fp32'),
+                                             runs[0].core.agent.device)
+    engine = _engine(runs, precision)
+    if engine is None:
+        precision = runs[0].core.agent.precision  # bf16 CNNs of image agents, else fp32
+    lead = runs[0].counters
+    for run in runs:
+        run.core.start_clock()
+    update_credit = 0.0
+    every = config.eval_every
+    next_eval = (lead['env_steps'] // every + 1) * every
+    label = f'{config.algo} {config.task}' + (f' x{len(runs)} seeds' if len(runs) > 1 else '')
+    bar = tqdm(total=config.total_env_steps, initial=lead['env_steps'], disable=not progress,
+               unit='step', desc=label, mininterval=2.0)
+    while lead['env_steps'] < config.total_env_steps:
+        for run in runs:
+            run.collect()
+        bar.update(config.num_envs)
+        ready = [run.ready for run in runs]
+        if engine is not None and any(ready) and not all(ready):
+            raise RuntimeError('batched seeds fell out of lockstep (episodes of different '
+                               'lengths); train these seeds one at a time')
+        if any(ready):
+            update_credit += config.num_envs * config.updates_per_env_step
+            while update_credit >= 1.0:
+                _update(runs, engine)
+                update_credit -= 1.0
+        if lead['env_steps'] >= next_eval or lead['env_steps'] >= config.total_env_steps:
+            next_eval += every
+            if engine is not None:
+                engine.export_optimizer_state()
+            for run in runs:
+                row = run.core.evaluate()
+                run.core.save_checkpoint()
+            bar.set_postfix(success=f'{row["eval_success"]:.2f}',
+                            loss=f'{row["critic_loss"]:.3f}')
+    bar.close()
+    summaries = []
+    for run in runs:
+        _plot(run.core.out_dir, run.core.rows)
+        summary = {**run.summary(), 'batched': engine is not None, 'precision': precision}
+        (run.core.out_dir / 'summary.json').write_text(json.dumps(summary, indent=2))
+        summaries.append(summary)
+    return summaries
+
+
+def _update(runs: list[_SeedRun], engine) -> None:
+    """One update of every ready seed, each on a batch from its own replay and generator."""
+    if engine is None:
+        for run in runs:
+            if run.ready:
+                run.core.update()
+        return
+    batches = [run.core.sample_batch() for run in runs]
+    for run, metrics in zip(runs, engine.update(batches)):
+        run.core.record(metrics)

@@ -35,12 +35,47 @@ def _produced(log_dir: Path, robots: int) -> int:
     return total
 
 
+def stop_robots_then_learner(group: ProcessGroup, learner, settle: float = 1.0) -> None:
+    """
+    Stop the policies, then the sims, then the learner (SIGINT: it drains and flushes).
+
+    Policies first: the lockstep sims then wait, so no episode ends half-sent; the sims next,
+    after their last messages had time to arrive; the learner last.
+    """
+    for child in group.children:
+        if child.name.startswith('policy_node'):
+            child.stop()
+    time.sleep(settle)
+    for child in group.children:
+        if child.name.startswith('sim_bridge'):
+            child.stop()
+    time.sleep(2 * settle)
+    learner.stop(timeout=60.0)
+
+
+def account(out: Path, log_dir: Path, robots: int) -> dict:
+    """
+    Check what the sims produced against what the learner ingested or counted.
+
+    ``unaccounted`` = produced - ingested - lost - joined_mid_episode: transitions that went
+    missing without any counter saying so (must be 0).
+    """
+    final = _status(out)
+    ingested = final.get('live_transitions', 0)
+    joined = sum(r.get('joined_mid_episode', 0) for r in final.get('robots', {}).values())
+    lost = final.get('lost_transitions', 0)
+    produced = _produced(log_dir, robots)
+    return {'produced': produced, 'ingested': ingested, 'lost': lost,
+            'joined_mid_episode': joined, 'unaccounted': produced - ingested - lost - joined,
+            'updates': final.get('updates', 0)}
+
+
 def measure(task: str, robots: int, seconds: float, config: str, bag: Path, root: Path,
             env: dict, **learner_params) -> dict:
     out, log_dir = root / f'learner_{robots}', root / f'logs_{robots}'
     with stop_children_on_sigterm(), ProcessGroup() as group:
         learner = start_learner(group, out, env, log_dir, task=task, robots=max(robots, 1),
-                                config=config, bags=f'[{bag}]', eval_every=0,
+                                config=config, bags=f'[{bag}]', eval_every=10**9,
                                 checkpoint_every=10**9, actor_every=500, save_replay=False,
                                 **{'rate_limit': False, 'min_replay': 1000, **learner_params})
         actor = wait_for_actor(out, group, timeout=180.0)
@@ -53,30 +88,18 @@ def measure(task: str, robots: int, seconds: float, config: str, bag: Path, root
         time.sleep(seconds)
         last = _status(out)
         group.check()
-        # Stop the policies first: the sims then wait, and no episode ends half-sent.
-        for child in group.children:
-            if child.name.startswith('policy_node'):
-                child.stop()
-        time.sleep(1.0)
-        for child in group.children:
-            if child.name.startswith('sim_bridge'):
-                child.stop()
-        time.sleep(2.0)
-        learner.stop(timeout=30.0)  # SIGINT: it flushes its assemblers into the last status
+        stop_robots_then_learner(group, learner)
         final = _status(out)
     dt = max(last['time'] - first['time'], 1e-9)
-    ingested = final.get('live_transitions', 0)
-    joined = sum(r.get('joined_mid_episode', 0) for r in final.get('robots', {}).values())
-    lost = final.get('lost_transitions', 0)
-    produced = _produced(log_dir, robots)
+    counts = account(out, log_dir, robots)
     return {'robots': robots,
             'transitions_per_s': round((last['live_transitions'] - first['live_transitions'])
                                        / dt, 1),
             'updates_per_s': round((last['updates'] - first['updates']) / dt, 1),
-            'produced': produced, 'ingested': ingested, 'lost': lost,
-            'joined_mid_episode': joined,
-            'unaccounted': produced - ingested - lost - joined,
-            'lost_share': round(lost / max(final.get('announced_transitions', 0), 1), 6),
+            **{k: counts[k] for k in ('produced', 'ingested', 'lost', 'joined_mid_episode',
+                                      'unaccounted')},
+            'lost_share': round(counts['lost'] / max(final.get('announced_transitions', 0), 1),
+                                6),
             'window_s': round(dt, 1)}
 
 
@@ -84,7 +107,7 @@ def run_ingest_bench(task: str = 'fetch_reach', robots=(0, 1, 2, 4), seconds: fl
                      config: str = '') -> dict:
     import os
 
-    from dnce_ros.data.bags import random_rollouts, write_rollout_bag
+    from dnce_ros.data.bag_fixtures import random_rollouts, write_rollout_bag
     from sim_bridge.tasks import get_spec
     env = ros_environment()
     env.setdefault('OMP_NUM_THREADS', '1')

@@ -7,13 +7,22 @@ beforehand out of a synthetic replay (sampling is not timed). Entries are timed 
 interleaved rounds so that drift in the machine's load hits all of them alike; the figure is
 the median over rounds. FLOPs per update are counted by ``torch.utils.flop_counter`` (the
 matrix products actually executed, forward and backward) and turned into achieved GFLOP/s,
-compared with a dense 2048^3 matmul timed in the same rounds.
+compared with a dense 2048^3 matmul timed in the same rounds (fp32 and bf16).
+
+Seed batching (``training.seed_batch``): the batched DNCE update of K = 1 and K seeds
+(``seeds``, default 5) in fp32 and bf16, timed in the same rounds; one batched call advances
+every seed by one update, so its calls/s are the per-seed updates/s, and
+``ratios.per_seed_speedup_k5`` divides the best of them by the single agent's fp32 DNCE
+updates/s. ``gemm_bf16`` is the bf16 rate of the update's largest GEMM shape, stacked for K
+seeds, the limit of the bf16 update. The image DNCE update (fetch_reach_image sizes: Atari CNN,
+64x64x3 states and goals) runs in fp32 and with bf16 convolutions.
 
 Run: ``python -m dnce_ros.bench.update [--threads 1]`` (prints a table, then one JSON line,
 ratios first); ``run_update_bench()`` returns the same figures as a dict.
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import statistics
@@ -25,7 +34,7 @@ from torch.nn import functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 from sim_bridge.tasks import get_spec
-from training import algorithms, quantities
+from training import algorithms, quantities, seed_batch
 from training.agent import Agent, frozen, pick_device
 from training.config import TrainConfig
 from training.networks import DistributionalCritic, TanhGaussianActor
@@ -34,7 +43,9 @@ from training.replay import EpisodeReplay
 # Ratio: (bound, direction). The DNCE update against the literal Alg. 1 and against the
 # dense-matmul rate, and the cost that temporal consistency adds to it.
 TARGETS = {'dnce_vs_literal': (2.5, '>='), 'dnce_vs_matmul': (0.5, '>='),
-           'dnce_tc_overhead': (0.4, '<='), 'dnce_tc1_overhead': (0.4, '<=')}
+           'dnce_tc_overhead': (0.4, '<='), 'dnce_tc1_overhead': (0.4, '<='),
+           'per_seed_speedup_k5': (2.0, '>='), 'image_aggregate_vs_6.8': (3.0, '>=')}
+IMAGE_BASELINE = 6.8  # image DNCE updates/s of issue 9 (batch 256, 2 threads)
 
 
 class LiteralAlg1:
@@ -123,7 +134,7 @@ def _rate(step, seconds: float, device) -> float:
 def run_update_bench(batch_size: int = 256, seconds: float = 1.0, rounds: int = 3,
                      algos: tuple[str, ...] | None = None, device: str | None = None,
                      threads: int | None = None, matmul_size: int = 2048,
-                     show: bool = True) -> dict:
+                     show: bool = True, seeds: int = 5, image: bool = True) -> dict:
     """
     Measure and print; returns the figures, ratios first (see module docstring).
 
@@ -135,12 +146,36 @@ def run_update_bench(batch_size: int = 256, seconds: float = 1.0, rounds: int = 
         torch.set_num_threads(threads)
     try:
         return _bench(batch_size, seconds, rounds, algos, pick_device(device), matmul_size,
-                      show)
+                      show, seeds, image)
     finally:
         torch.set_num_threads(saved_threads)
 
 
-def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show) -> dict:
+class _Batched:
+    """K seeds' DNCE agents updated by one ``SeedBatch`` (one call: one update per seed)."""
+
+    def __init__(self, spec, config, device, seeds: int, precision: str):
+        agents = []
+        for seed in range(seeds):
+            torch.manual_seed(seed)
+            agents.append(Agent(spec, config, device, torch.Generator().manual_seed(seed)))
+        self.engine = seed_batch.SeedBatch(agents, precision)
+        self.seeds = seeds
+
+    def update(self, batches):
+        return self.engine.update(batches)
+
+
+def _image_replay(spec, rng, episodes: int = 24, steps: int = 50) -> EpisodeReplay:
+    replay = EpisodeReplay(spec.state_dim, spec.action_dim, episodes * (steps + 1), np.uint8)
+    for _ in range(episodes):
+        replay.add_episode(rng.integers(0, 256, (steps + 1, spec.state_dim), dtype=np.uint8),
+                           rng.uniform(-1, 1, (steps, spec.action_dim)).astype(np.float32))
+    return replay
+
+
+def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
+           image=True) -> dict:
     spec = get_spec('fetch_reach')
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
@@ -148,9 +183,28 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show) -> dict:
     names = list(dict.fromkeys(['dnce', *(algos or algorithms.ALGORITHMS)]))
     runners = {name: Agent(spec, _config(name, batch_size), dev) for name in names}
     runners['literal_alg1'] = LiteralAlg1(spec, _config('dnce', batch_size), dev)
+    bf16 = seed_batch.bf16_supported(dev)
+    precisions = ('fp32', 'bf16') if bf16 else ('fp32',)
+    for k in dict.fromkeys((1, seeds)):
+        for precision in precisions:
+            runners[f'dnce_k{k}_{precision}'] = _Batched(spec, _config('dnce', batch_size), dev,
+                                                         k, precision)
+    image_spec = get_spec('fetch_reach_image')
+    if image:
+        for precision in precisions:
+            config = dataclasses.replace(_config('dnce', batch_size), task=image_spec.name,
+                                         precision=precision)
+            torch.manual_seed(0)
+            runners[f'dnce_image_{precision}'] = Agent(image_spec, config, dev)
+        image_replay = _image_replay(image_spec, rng)
     batches = {}
     for name, runner in runners.items():
-        if isinstance(runner, Agent):
+        if isinstance(runner, _Batched):
+            batches[name] = [[runner.engine.agents[0].sample_batch(replay, rng)
+                              for _ in range(runner.seeds)] for _ in range(4)]
+        elif name.startswith('dnce_image'):
+            batches[name] = [runner.sample_batch(image_replay, rng) for _ in range(2)]
+        elif isinstance(runner, Agent):
             batches[name] = [runner.sample_batch(replay, rng) for _ in range(4)]
         else:
             batches[name] = [replay.sample(batch_size, 0.99, rng) for _ in range(4)]
@@ -168,7 +222,13 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show) -> dict:
     a, b = (torch.randn(size, size, device=dev) for _ in range(2))
     width, out = config.hidden[-1], config.bins * config.repr_dim
     x, w = torch.randn(batch_size, width, device=dev), torch.randn(width, out, device=dev)
-    rates: dict[str, list[float]] = {name: [] for name in [*runners, 'matmul', 'gemm']}
+    a16, b16 = a.bfloat16(), b.bfloat16()
+    # The update's largest GEMM (the encoders' last layer), stacked as the batched critic
+    # runs it for K seeds (2K members), in bf16.
+    xs = torch.randn(2 * seeds, batch_size, width, device=dev, dtype=torch.bfloat16)
+    ws = torch.randn(2 * seeds, width, out, device=dev, dtype=torch.bfloat16)
+    references = ['matmul', 'gemm'] + (['matmul_bf16', 'gemm_bf16'] if bf16 else [])
+    rates: dict[str, list[float]] = {name: [] for name in [*runners, *references]}
     for _ in range(rounds):  # interleaved, so load drift hits every entry alike
         for name, runner in runners.items():
             cycle = itertools.cycle(batches[name])
@@ -176,6 +236,11 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show) -> dict:
         rates['matmul'].append(_rate(lambda: a @ b, seconds / 2, dev) * 2 * size ** 3 / 1e9)
         rates['gemm'].append(_rate(lambda: x @ w, seconds / 2, dev)
                              * 2 * batch_size * width * out / 1e9)
+        if bf16:
+            rates['matmul_bf16'].append(_rate(lambda: a16 @ b16, seconds / 2, dev)
+                                        * 2 * size ** 3 / 1e9)
+            rates['gemm_bf16'].append(_rate(lambda: torch.bmm(xs, ws), seconds / 2, dev)
+                                      * 2 * 2 * seeds * batch_size * width * out / 1e9)
     median = {name: statistics.median(values) for name, values in rates.items()}
     updates = {name: median[name] for name in runners}
     gflops = {name: updates[name] * flops[name] / 1e9 for name in runners}
@@ -185,8 +250,19 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show) -> dict:
     for name in ('dnce_tc', 'dnce_tc1'):
         if name in updates:
             ratios[f'{name}_overhead'] = updates['dnce'] / updates[name] - 1.0
+    batched = {p: updates[f'dnce_k{seeds}_{p}'] for p in precisions}
+    best = max(batched, key=batched.get)
+    ratios[f'per_seed_speedup_k{seeds}'] = batched[best] / updates['dnce']
+    ratios[f'k{seeds}_bf16_vs_fp32'] = (batched['bf16'] / batched['fp32'] if bf16
+                                        else float('nan'))
+    ratios['k1_engine_vs_agent'] = updates['dnce_k1_fp32'] / updates['dnce']
+    if image:
+        image_rates = {p: updates[f'dnce_image_{p}'] for p in precisions}
+        ratios['image_bf16_vs_fp32'] = (image_rates['bf16'] / image_rates['fp32'] if bf16
+                                        else float('nan'))
+        ratios['image_aggregate_vs_6.8'] = max(image_rates.values()) / IMAGE_BASELINE
     met = {k: (v >= TARGETS[k][0]) if TARGETS[k][1] == '>=' else (v <= TARGETS[k][0])
-           for k, v in ratios.items()}
+           for k, v in ratios.items() if k in TARGETS}
     result = {
         'ratios': {k: round(v, 3) for k, v in ratios.items()},
         'targets': {k: f'{op} {bound}' for k, (bound, op) in TARGETS.items()},
@@ -195,7 +271,13 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show) -> dict:
         'gflop_per_update': {k: round(v / 1e9, 3) for k, v in flops.items()},
         'achieved_gflops': {k: round(v, 1) for k, v in gflops.items()},
         'matmul_gflops': round(matmul, 1),
+        'matmul_gflops_bf16': round(median['matmul_bf16'], 1) if bf16 else None,
         f'gemm_{batch_size}x{width}x{out}_gflops': round(median['gemm'], 1),
+        f'gemm_bf16_{2 * seeds}x{batch_size}x{width}x{out}_gflops':
+            round(median['gemm_bf16'], 1) if bf16 else None,
+        'seeds': seeds, 'best_precision_k': best,
+        'seed_updates_per_s': {k: round(v * runners[k].seeds, 2) for k, v in updates.items()
+                               if isinstance(runners[k], _Batched)},
         'batch_size': batch_size, 'rounds': rounds, 'device': str(dev),
         'threads': torch.get_num_threads(),
     }
@@ -203,14 +285,21 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show) -> dict:
         print(f'{"algorithm":<22}{"updates/s":>10}{"GFLOP/upd":>11}{"GFLOP/s":>9}'
               f'{"% matmul":>10}{"x literal":>11}')
         for name in runners:
+            reference = median['matmul_bf16'] if name.endswith('bf16') else matmul
             print(f'{name:<22}{updates[name]:>10.1f}{flops[name] / 1e9:>11.3f}'
-                  f'{gflops[name]:>9.1f}{100 * gflops[name] / matmul:>9.0f}%'
+                  f'{gflops[name]:>9.1f}{100 * gflops[name] / reference:>9.0f}%'
                   f'{updates[name] / updates["literal_alg1"]:>11.2f}')
-        print(f'dense {size}^3 matmul: {matmul:.1f} GFLOP/s; {batch_size}x{width}x{out} GEMM: '
-              f'{median["gemm"]:.1f} GFLOP/s; {torch.get_num_threads()} threads, {dev}')
-        print('ratios: ' + ', '.join(f'{k} {v:.2f} (target {result["targets"][k]}'
-                                     f'{"" if met[k] else ", MISSED"})'
-                                     for k, v in ratios.items()))
+        print('(batched entries: calls/s = updates/s of each seed; GFLOP of all seeds; % of '
+              'the matmul of the same precision)')
+        print(f'dense {size}^3 matmul: {matmul:.1f} GFLOP/s fp32'
+              + (f', {median["matmul_bf16"]:.1f} bf16' if bf16 else '')
+              + f'; {batch_size}x{width}x{out} GEMM: {median["gemm"]:.1f} GFLOP/s'
+              + (f'; bf16 at the batched shape {median["gemm_bf16"]:.1f}' if bf16 else '')
+              + f'; {torch.get_num_threads()} threads, {dev}')
+        print('ratios: ' + ', '.join(
+            f'{k} {v:.2f}' + (f' (target {result["targets"][k]}'
+                              f'{"" if met[k] else ", MISSED"})' if k in met else '')
+            for k, v in ratios.items()))
     return result
 
 
@@ -221,9 +310,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument('--seconds', type=float, default=1.0, help='per entry and round')
     parser.add_argument('--rounds', type=int, default=3)
     parser.add_argument('--device', default=None, help="'cpu', 'cuda' (default: CUDA if any)")
+    parser.add_argument('--seeds', type=int, default=5, help='K of the batched entries')
+    parser.add_argument('--no-image', action='store_true', help='skip the image updates')
+    parser.add_argument('--algos', nargs='+', default=None, help='default: every algorithm')
     args = parser.parse_args(argv)
     print(json.dumps(run_update_bench(seconds=args.seconds, rounds=args.rounds,
-                                      device=args.device, threads=args.threads)))
+                                      device=args.device, threads=args.threads,
+                                      seeds=args.seeds, image=not args.no_image,
+                                      algos=tuple(args.algos) if args.algos else None)))
 
 
 if __name__ == '__main__':

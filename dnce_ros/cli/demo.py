@@ -14,15 +14,36 @@ def add_parser(sub) -> None:
     p.add_argument('--checkpoint', default='')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--log-dir', default=None, help='write each node\'s output here')
+    p.add_argument('--record', default='', metavar='FILE.gif',
+                   help='render the run offscreen (MUJOCO_GL=egl) with the goal drawn in, '
+                   'to this GIF (MuJoCo tasks)')
     p.set_defaults(func=run)
+
+
+def check_before_start(args) -> None:
+    """Refuse what would fail once the processes run: no checkpoint, an unwritable GIF."""
+    from dnce_ros.control.policy import default_checkpoint, load_actor
+    from sim_bridge import recording, tasks
+    spec = tasks.get_spec(args.task)
+    load_actor(args.checkpoint or default_checkpoint(args.task), spec, 'cpu')
+    if args.record:
+        recording.check_recordable(spec)
+        recording.check_record_path(args.record)
 
 
 def run(args) -> int:
     from dnce_ros.orchestration.demo import print_report, run_demo
     from dnce_ros.orchestration.processes import ChildDied
+    from training.checkpoint import CheckpointError
+    try:
+        check_before_start(args)
+    except (KeyError, ValueError, CheckpointError) as exc:
+        err('demo', exc.args[0] if exc.args else str(exc))
+        return 2
     try:
         report = run_demo(args.task, args.goals, args.checkpoint, args.seed,
-                          Path(args.log_dir) if args.log_dir else None)
+                          Path(args.log_dir) if args.log_dir else None,
+                          record=str(Path(args.record).resolve()) if args.record else '')
     except (ChildDied, TimeoutError) as exc:
         err('demo', str(exc))
         return 1

@@ -32,16 +32,15 @@ def add_parser(sub) -> None:
 def _overrides(items) -> dict:
     import yaml
 
-    from dnce_ros.nodes.learner_node import OVERRIDES
+    from training.config import coerce, ros_fields
+    keys = [name for name, _, _ in ros_fields()]
     out = {}
     for item in items:
         key, sep, value = item.partition('=')
-        if not sep or key not in OVERRIDES:
-            raise ValueError(f'--set expects KEY=VALUE with KEY one of {", ".join(OVERRIDES)}, '
+        if not sep or key not in keys:
+            raise ValueError(f'--set expects KEY=VALUE with KEY one of {", ".join(keys)}, '
                              f'got {item!r}')
-        out[key] = yaml.safe_load(value)
-        if OVERRIDES[key] == OVERRIDES['learning_rate']:  # a DOUBLE parameter needs a float
-            out[key] = float(out[key])
+        out[key] = coerce(key, yaml.safe_load(value))  # a DOUBLE parameter needs a float
     return out
 
 

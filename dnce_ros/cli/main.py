@@ -1,17 +1,18 @@
 """
 The ``dnce`` command: work without ROS tooling.
 
-One module per subcommand (train, eval, demo, learn, record, export, bench); each imports
-what it needs only when it runs.
+One module per subcommand (train, eval, demo, learn, record, export, bench, experiment,
+forecast, baseline); each imports what it needs only when it runs.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 
-from dnce_ros.cli import bench, demo, eval, export, learn, record, train
+from dnce_ros.cli import (baseline, bench, demo, eval, experiment, export, forecast, learn,
+                          record, train)
 
-SUBCOMMANDS = (train, eval, demo, learn, record, export, bench)
+SUBCOMMANDS = (train, eval, demo, learn, record, export, bench, experiment, forecast, baseline)
 
 
 def build_parser() -> argparse.ArgumentParser:

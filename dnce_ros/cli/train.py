@@ -9,20 +9,18 @@ from dnce_ros.cli.common import err
 
 
 def add_parser(sub) -> None:
+    from training.config import add_config_flags
     p = sub.add_parser('train', help='train an algorithm on a task (no ROS)')
-    p.add_argument('--task', default='fetch_reach')
-    p.add_argument('--algo', default=None, help='algorithm (default from the config: dnce)')
+    # One flag per TrainConfig field (--task, --algo, --seed, --steps, --batch-size, ...),
+    # derived from its declaration; unset flags leave the config file's value.
+    add_config_flags(p.add_argument_group('hyper-parameters (training/config.py)'))
     p.add_argument('--config', default=None, help='YAML hyper-parameters (config/dnce.yaml)')
-    p.add_argument('--steps', type=int, default=None, help='total environment steps')
-    p.add_argument('--seed', type=int, default=0)
     p.add_argument('--out', default='runs/train', help='output directory')
+    p.add_argument('--seeds', type=int, nargs='+', default=None, metavar='SEED',
+                   help='train these seeds side by side in one process (batched updates), '
+                   'each into OUT/seed_<k>/ as a single run; instead of --seed')
     p.add_argument('--resume', action='store_true', help='continue from OUT/checkpoint')
     p.add_argument('--device', default='auto', help="'auto' (CUDA when present), 'cpu', 'cuda'")
-    p.add_argument('--eval-every', type=int, default=None)
-    p.add_argument('--eval-episodes', type=int, default=None)
-    p.add_argument('--min-replay', type=int, default=None)
-    p.add_argument('--num-envs', type=int, default=None)
-    p.add_argument('--batch-size', type=int, default=None)
     p.add_argument('--set', action='append', metavar='KEY=VALUE',
                    help='override any config key, e.g. --set hidden=[32,32] '
                    '--set consistency_weight=1.0 (repeatable)')
@@ -44,12 +42,10 @@ def yaml_value(text: str):
 
 
 def run(args) -> int:
-    from training.config import TrainConfig, default_config_path
-    from training.trainer import NonFiniteLoss, train
-    overrides = {'task': args.task, 'algo': args.algo, 'seed': args.seed,
-                 'total_env_steps': args.steps, 'eval_every': args.eval_every,
-                 'eval_episodes': args.eval_episodes, 'min_replay': args.min_replay,
-                 'num_envs': args.num_envs, 'batch_size': args.batch_size}
+    from training.config import TrainConfig, default_config_path, fields
+    from training.checkpoint import CheckpointError
+    from training.trainer import NonFiniteLoss, train, train_seeds
+    overrides = {f.name: getattr(args, f.name) for f in fields()}
     config_path = args.config or default_config_path()
     try:
         # --set KEY=VALUE: any other config key, VALUE read as YAML ([32, 32], 1.0, true).
@@ -59,14 +55,27 @@ def run(args) -> int:
                 raise ValueError(f'--set expects KEY=VALUE, got {item!r}')
             overrides[key.strip()] = yaml_value(value)
         config = TrainConfig.from_yaml(config_path, **overrides)
+        if args.seeds is not None:
+            from training.seed_batch import check_seeds
+            check_seeds(args.seeds)
     except (ValueError, OSError) as exc:
         err('train', str(exc))
         return 2
     if args.bag:
+        if args.seeds:
+            err('train', '--seeds trains by collecting; with --bag train one seed (--seed)')
+            return 2
         return train_from_bags(args, config)
     try:
-        summary = train(config, args.out, resume=args.resume, device=args.device,
-                        progress=not args.quiet)
+        if args.seeds:
+            summary = train_seeds(config, args.seeds, args.out, resume=args.resume,
+                                  device=args.device, progress=not args.quiet)
+        else:
+            summary = train(config, args.out, resume=args.resume, device=args.device,
+                            progress=not args.quiet)
+    except (MemoryError, CheckpointError) as exc:
+        err('train', str(exc))
+        return 2
     except (KeyError, ValueError, NonFiniteLoss) as exc:
         err('train', exc.args[0] if exc.args else str(exc))
         return 1
@@ -79,7 +88,8 @@ def train_from_bags(args, config) -> int:
 
     from tqdm import tqdm
 
-    from dnce_ros.data.bags import BagError, episodes_from_bags
+    from dnce_ros.data.bag_reader import episodes_from_bags
+    from dnce_ros.data.bag_topics import BagError
     from sim_bridge.tasks import get_spec
     from training.checkpoint import CheckpointError
     from training.learner_core import LearnerCore, NonFiniteLoss

@@ -26,6 +26,7 @@ class ActorUpdates:
         self._wanted: str | None = None
         self._ready: tuple[object, str] | None = None
         self._wake = threading.Event()
+        self._closed = False
         self.current_path = ''
         self.loaded = 0
         self.refused = 0
@@ -38,9 +39,17 @@ class ActorUpdates:
             self._wanted = path
         self._wake.set()
 
+    def close(self) -> None:
+        """Stop the loader thread (lifecycle cleanup); a load in progress is discarded."""
+        self._closed = True
+        self._wake.set()
+        self._thread.join(timeout=10.0)
+
     def _run(self) -> None:
         while True:
             self._wake.wait()
+            if self._closed:
+                return
             with self._lock:
                 path, self._wanted = self._wanted, None
                 self._wake.clear()
@@ -89,6 +98,13 @@ class ActionOutlet:
         self.repeats = 0
         self._last_key: int | None = None
         self._last_msg = None
+
+    def resend(self, key: int) -> bool:
+        """Send the answer already given to stamp ``key`` again; False when ``key`` is new."""
+        if key != self._last_key:
+            return False
+        self.publish(self._last_msg)
+        return True
 
     def publish(self, msg) -> None:
         key = wire.stamp_key(msg.header.stamp)

@@ -71,10 +71,15 @@ class TorchActor:
 
 def load_actor(path: str | Path, spec: TaskSpec, device: str = 'cpu'):
     """Load the actor of a checkpoint for ``spec``; CheckpointError says why it cannot."""
-    tensors, meta = ckpt.read_numpy(path)
-    if meta.get('task') not in (None, spec.name):
+    if not Path(path).is_file() and Path(path) == default_checkpoint(spec.name):
         raise ckpt.CheckpointError(
-            f'checkpoint {path} was trained on task {meta["task"]!r}, not {spec.name!r}')
+            f'no checkpoint ships for task {spec.name} (looked for {path}); train one with '
+            f'`dnce train --task {spec.name} --out runs/{spec.name}` and pass it with '
+            f'checkpoint:=runs/{spec.name}/checkpoint.safetensors (policy_node) or '
+            f'--checkpoint (dnce), or ship it with `dnce export '
+            f'runs/{spec.name}/checkpoint.safetensors {path}`')
+    tensors, meta = ckpt.read_numpy(path)
+    ckpt.check_compatible(path, meta, spec)
     if 'actor.mean.weight' not in tensors:
         raise ckpt.CheckpointError(f'checkpoint {path} holds no actor (actor.* tensors)')
     if device == 'auto':

@@ -49,6 +49,13 @@ COUNTED = {
     'split_episodes': 'episodes cut into exact runs because transitions were missing',
     'mislabelled_observations': "observations whose labels are not the task's (dropped)",
     'mislabelled_actions': "actions whose labels are not the task's (dropped)",
+    'missed_episodes': 'episodes whose episode_end never came: the numbers sim_bridge gives '
+                       'them skip (the learner was down, say); their steps are unknown',
+    'restarted_streams': 'times the stamps went back for good (a sim restarted, or a stray '
+                         'message stamped far ahead): the stream is joined afresh',
+    'abandoned_ends': 'episode_end messages pending, stamped after the point where the '
+                      'stream restarted (dropped with it)',
+    'bad_ends': 'episode_end messages with more steps than the buffer holds (ignored)',
 }
 
 
@@ -104,6 +111,14 @@ class EpisodeAssembler:
         # stream was matched with their publisher (DDS discovery), which is joining late, not
         # losing them.
         self._first_action: int | None = None
+        # The highest episode number seen on episode_end (sim_bridge counts them): a jump
+        # says whole episodes went by unseen. A restarted learner sets it from its last run.
+        self.last_episode: int | None = None
+        # Late messages in a row: ``reorder`` late observations with no message in order
+        # between them mean the stamps went back (a restarted sim starts at 0 again, or a
+        # stray message stamped far ahead closed an episode there): the stream restarts.
+        self._late: collections.deque = collections.deque(maxlen=4 * reorder + 8)
+        self._late_observations = 0
 
     # -- input ----------------------------------------------------------------------------
     def _vector(self, values, size: int, what: str) -> np.ndarray | None:
@@ -128,7 +143,14 @@ class EpisodeAssembler:
         if self._closed_until is not None and stamp <= self._closed_until:
             known = self._recent_kind(stamp) is not None
             self.counts['duplicate_observations' if known else 'late_observations'] += 1
+            if not known:
+                self._late.append(('obs', stamp, state))
+                self._late_observations += 1
+                if self._late_observations >= self.reorder:
+                    self._restart_stream()
             return
+        self._late.clear()
+        self._late_observations = 0
         seen = self._obs.get(stamp)
         if seen is not None:
             same = np.array_equal(seen, state)
@@ -148,8 +170,11 @@ class EpisodeAssembler:
             return
         if self._closed_until is not None and stamp <= self._closed_until:
             kind = self._recent_kind(stamp)
-            self.counts[{None: 'unmatched_actions', 'terminal': 'terminal_actions',
-                         'answered': 'duplicate_actions', 'open': 'late_actions'}[kind]] += 1
+            reason = {None: 'unmatched_actions', 'terminal': 'terminal_actions',
+                      'answered': 'duplicate_actions', 'open': 'late_actions'}[kind]
+            self.counts[reason] += 1
+            if kind is None and self._late_observations:
+                self._late.append(('act', stamp, action))  # may belong to a restarted stream
             return
         seen = self._actions.get(stamp)
         if seen is not None:
@@ -165,16 +190,63 @@ class EpisodeAssembler:
         self._settle()
 
     def episode_end(self, stamp: int, steps: int | None = None, success: bool | None = None,
-                    reason: str = '') -> None:
+                    reason: str = '', number: int | None = None) -> None:
+        if steps is not None and steps > self.max_buffer:
+            self.counts['bad_ends'] += 1
+            return
+        if number is not None:
+            if self.last_episode is not None and number > self.last_episode + 1:
+                self.counts['missed_episodes'] += number - self.last_episode - 1
+            if self.last_episode is None or number > self.last_episode:
+                self.last_episode = number
         if self._closed_until is not None and stamp <= self._closed_until:
-            self.counts['duplicate_ends' if self._recent_kind(stamp) == 'terminal'
-                        else 'late_ends'] += 1
+            known = self._recent_kind(stamp) == 'terminal'
+            self.counts['duplicate_ends' if known else 'late_ends'] += 1
+            if not known and self._late_observations:
+                self._late.append(('end', stamp, (steps, success, reason, number)))
             return
         if any(end.stamp == stamp for end in self._ends):
             self.counts['duplicate_ends'] += 1
             return
         bisect.insort(self._ends, _End(stamp, steps, success, reason), key=lambda e: e.stamp)
         self._settle()
+
+    def _restart_stream(self) -> None:
+        """
+        Join the stream afresh: its stamps went back and stayed back.
+
+        Whatever is pending is stamped after the restart point and belongs to the old time
+        line (or is a stray message): it is dropped and counted. The late messages that made
+        the decision are then fed again, as the start of the new stream.
+        """
+        late = list(self._late)
+        self._late.clear()
+        self._late_observations = 0
+        self.counts['restarted_streams'] += 1
+        self.counts['abandoned_ends'] += len(self._ends)
+        self.counts['unfinished_observations'] += len(self._obs)
+        self.counts['unmatched_actions'] += sum(1 for s in self._action_stamps
+                                                if s not in self._obs)
+        self._ends.clear()
+        self._obs.clear()
+        self._obs_stamps.clear()
+        self._actions.clear()
+        self._action_stamps.clear()
+        self._paired_pending = 0
+        self._closed_until = None
+        self._recent.clear()
+        self._first_action = None
+        self.last_episode = None  # a restarted sim counts its episodes from 0 again
+        for kind, stamp, values in late:
+            # Counted as late when they came; now they are the new stream's.
+            self.counts[{'obs': 'late_observations', 'act': 'unmatched_actions',
+                         'end': 'late_ends'}[kind]] -= 1
+            if kind == 'obs':
+                self.observation(stamp, values)
+            elif kind == 'act':
+                self.action(stamp, values)
+            else:
+                self.episode_end(stamp, *values)
 
     # -- output ---------------------------------------------------------------------------
     def pop_episodes(self) -> list[Episode]:
@@ -201,7 +273,7 @@ class EpisodeAssembler:
 
     def report(self) -> dict:
         return {'source': self.source, 'episodes': self.episodes,
-                'transitions': self.transitions,
+                'transitions': self.transitions, 'last_episode': self.last_episode,
                 'announced_transitions': self.announced_transitions,
                 **{k: int(v) for k, v in sorted(self.counts.items()) if v}}
 
@@ -336,15 +408,26 @@ def stamp_of(msg) -> int:
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
+def _count(text) -> int | None:
+    # isdigit() alone accepts other scripts' digits and unbounded lengths; a count is ASCII.
+    return int(text) if isinstance(text, str) and text.isascii() and text.isdigit() \
+        and len(text) < 19 else None
+
+
 def episode_end_fields(msg) -> tuple[int | None, bool | None, str]:
     """Return (steps, success, reason) of an episode_end DiagnosticArray; None if absent."""
+    steps, success, reason, _ = episode_end_values(msg)
+    return steps, success, reason
+
+
+def episode_end_values(msg) -> tuple[int | None, bool | None, str, int | None]:
+    """Return (steps, success, reason, episode number) of an episode_end; None if absent."""
     status = next((s for s in msg.status if s.name == 'episode'),
                   msg.status[0] if len(msg.status) else None)
     values = {kv.key: kv.value for kv in status.values} if status is not None else {}
-    steps = values.get('steps', '')
     success = values.get('success')
-    return (int(steps) if steps.isdigit() else None,
-            None if success is None else success == 'true', values.get('reason', ''))
+    return (_count(values.get('steps', '')), None if success is None else success == 'true',
+            values.get('reason', ''), _count(values.get('episode', '')))
 
 
 def feed_message(assembler: EpisodeAssembler, kind: str, msg, spec) -> None:
@@ -365,5 +448,5 @@ def feed_message(assembler: EpisodeAssembler, kind: str, msg, spec) -> None:
             return
         assembler.action(stamp_of(msg), msg.position)
     elif kind == 'episode_end':
-        steps, success, reason = episode_end_fields(msg)
-        assembler.episode_end(stamp_of(msg), steps, success, reason)
+        steps, success, reason, number = episode_end_values(msg)
+        assembler.episode_end(stamp_of(msg), steps, success, reason, number)

@@ -25,29 +25,117 @@ from pathlib import Path
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from safetensors import SafetensorError
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 
 from sim_bridge import wire
-from dnce_ros.data.bags import BagError, episodes_from_bags, robot_namespaces
+from training.config import coerce, ros_fields
+from dnce_ros.data.bag_reader import episodes_from_bags
+from dnce_ros.data.bag_topics import BagError, robot_namespaces
 from dnce_ros.data.episodes import EpisodeAssembler, feed_message
 
-# TrainConfig fields that may be set as parameters (unset: from the config file).
-OVERRIDES = {'algo': Parameter.Type.STRING, 'seed': Parameter.Type.INTEGER,
-             'batch_size': Parameter.Type.INTEGER, 'min_replay': Parameter.Type.INTEGER,
-             'updates_per_env_step': Parameter.Type.DOUBLE,
-             'learning_rate': Parameter.Type.DOUBLE, 'hidden': Parameter.Type.INTEGER_ARRAY,
-             'bins': Parameter.Type.INTEGER, 'repr_dim': Parameter.Type.INTEGER,
-             'replay_capacity': Parameter.Type.INTEGER, 'eval_every': Parameter.Type.INTEGER,
-             'eval_episodes': Parameter.Type.INTEGER}
+# TrainConfig field type -> the ROS parameter type it is declared with.
+PARAMETER_TYPES = {int: Parameter.Type.INTEGER, float: Parameter.Type.DOUBLE,
+                   str: Parameter.Type.STRING, bool: Parameter.Type.BOOL,
+                   tuple: Parameter.Type.INTEGER_ARRAY}
+
+
+def config_parameter_descriptor(name: str, base: type, meta: dict) -> ParameterDescriptor:
+    """Describe a TrainConfig field as a parameter: its help text and range."""
+    descriptor = ParameterDescriptor(
+        description=f'{meta["doc"]} Unset: from the config file.', read_only=True)
+    low, high = meta['low'], meta['high']
+    if base is float and (low is not None or high is not None):
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float(low if low is not None else -1e308),
+            to_value=float(high if high is not None else 1e308))]
+    elif base is int and low is not None:
+        descriptor.integer_range = [IntegerRange(
+            from_value=int(low), to_value=int(high if high is not None else 2**62))]
+    return descriptor
 
 
 class StartupError(Exception):
     """A configuration problem that must stop the node before it runs."""
+
+
+class OutputHealth:
+    """
+    Writes to out_dir that may fail (disk full, read-only): counted, reported, retried.
+
+    A failed write never stops training: its partial temporary files are removed (a full
+    disk gets its space back), the complete files written before stay as they are (every
+    write goes to a temporary name and is renamed), ``error`` says what failed until a write
+    succeeds again, and a failed write is retried at most every ``retry_s`` seconds.
+    """
+
+    TEMPORARIES = ('checkpoint.safetensors.tmp', 'actor.safetensors.tmp', 'replay.tmp.npz',
+                   'progress.csv.tmp', 'status.json.tmp', 'bags_read.json.tmp')
+
+    def __init__(self, out_dir: Path, error_log, info_log, retry_s: float = 5.0,
+                 clock=time.monotonic):
+        self.out_dir, self.error_log, self.info_log = out_dir, error_log, info_log
+        self.retry_s, self.clock = retry_s, clock
+        self.error = ''
+        self.failures = 0
+        self._lock = threading.Lock()
+        self._retry_at: dict[str, float] = {}
+
+    def pending(self, what: str) -> bool:
+        """Say whether the last write of ``what`` failed (and has to be done again)."""
+        return what in self._retry_at
+
+    def due(self, what: str) -> bool:
+        """Say whether ``what`` may be tried now (not backing off after a failure)."""
+        return self.clock() >= self._retry_at.get(what, 0.0)
+
+    def write(self, what: str, action) -> bool:
+        """Run ``action`` (a write of ``what``); False, reported and cleaned up, on OSError."""
+        try:
+            action()
+        except (OSError, SafetensorError) as exc:  # safetensors wraps its I/O errors
+            with self._lock:
+                self.failures += 1
+                self._retry_at[what] = self.clock() + self.retry_s
+                first = not self.error
+                self.error = (f'cannot write {what} to {self.out_dir}: '
+                              f'{getattr(exc, "strerror", None) or exc}; training goes on, '
+                              f'the last complete '
+                              f'files are kept')
+            self._remove_temporaries()
+            if first:
+                self.error_log(self.error)
+            return False
+        with self._lock:
+            self._retry_at.pop(what, None)
+            recovered = self.error and not self._retry_at
+            if recovered:
+                self.error = ''
+        if recovered:
+            self.info_log(f'writing to {self.out_dir} again (after {self.failures} failed '
+                          f'writes)')
+        return True
+
+    def _remove_temporaries(self) -> None:
+        for name in self.TEMPORARIES:
+            try:
+                (self.out_dir / name).unlink(missing_ok=True)
+            except OSError:
+                pass  # read-only: nothing was written either
+
+
+def previous_status(out_dir: Path) -> dict:
+    """Return the status.json a previous run left in ``out_dir`` ({} if none or unreadable)."""
+    try:
+        status = json.loads((out_dir / 'status.json').read_text())
+    except (OSError, ValueError):
+        return {}
+    return status if isinstance(status, dict) else {}
 
 
 class LearnerFailed(Exception):
@@ -79,7 +167,8 @@ class Robot:
                                            wire.INGEST_QOS)
             for kind, msg_type in (('observation', JointState), ('action', JointState),
                                    ('episode_end', DiagnosticArray))}
-        node.create_subscription(PoseStamped, name('goal'), self.on_goal, wire.GOAL_QOS)
+        # Goals from publishers of any QoS (a `ros2 topic pub` as well as a latched one).
+        self.goal_sub = wire.AnyQosSubscription(node, PoseStamped, name('goal'), self.on_goal)
         self.goals = 0
 
     def on_goal(self, msg) -> None:
@@ -133,10 +222,11 @@ class LearnerNode(Node):
             'has, whatever is missing.')).value
         status_period = p('status_period', 1.0, _describe('Seconds between status reports.')
                           ).value
-        overrides = {key: p(key, kind, _describe(f'Overrides {key} of the config file.')).value
-                     for key, kind in OVERRIDES.items()}
-        if overrides.get('hidden') is not None:
-            overrides['hidden'] = tuple(overrides['hidden'])
+        # Every TrainConfig field (but task and total_env_steps, which are the node's own) is
+        # a parameter, typed, described and ranged from its declaration in training/config.py.
+        overrides = {name: coerce(name, p(name, PARAMETER_TYPES[base],
+                                          config_parameter_descriptor(name, base, meta)).value)
+                     for name, base, meta in ros_fields()}
 
         from sim_bridge.tasks import get_spec
         from training.checkpoint import CheckpointError
@@ -151,21 +241,37 @@ class LearnerNode(Node):
         if self.spec.is_image:
             raise StartupError(f'{task} is an image task; learner_node learns state tasks '
                                f'(observation vectors) only')
+        # What a previous run (killed, say) last reported, before this run overwrites it.
+        previous = previous_status(self.out_dir) if resume else {}
         try:
             self.config = TrainConfig.from_yaml(config_path or default_config_path(), task=task,
                                                 **overrides)
             self.core = LearnerCore(self.config, self.out_dir, device, resume, save_replay,
                                     threads, log=self.get_logger().warning)
-        except (OSError, ValueError, CheckpointError) as exc:
+        except CheckpointError as exc:
+            raise StartupError(f'{exc} (restore the file, or start afresh with '
+                               f'resume:=false or another out_dir)') from None
+        except (OSError, ValueError) as exc:
             raise StartupError(str(exc)) from None
+        self.output = OutputHealth(self.out_dir, self.get_logger().error,
+                                   self.get_logger().info)
+        self.restart = self._restart_report(previous)
         if self.core.resumed_from:
             r = self.core.resumed_from
             self.get_logger().info(f'resumed from {r["path"]} at update {r["updates"]}, '
                                    f'{r["env_steps"]} env steps, {r["replay_transitions"]} '
                                    f'transitions in replay')
         self.robots = [Robot(self, ns) for ns in robot_namespaces(robots, prefix)]
+        for robot in self.robots:
+            # Episodes that end while no learner runs are counted (missed_episodes) by the
+            # gap in sim_bridge's episode numbers, across a restart too.
+            last = self.restart.get('last_episodes', {}).get(robot.namespace)
+            if isinstance(last, int):
+                robot.assembler.last_episode = last
         self.status_pub = self.create_publisher(DiagnosticArray, 'learner_status',
                                                 wire.EVENT_QOS)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, wire.DIAGNOSTICS_TOPIC,
+                                                     wire.DIAGNOSTICS_QOS)
         self.episodes: queue.Queue = queue.Queue()
         self.announcements: queue.Queue = queue.Queue()
         self.live_emitted = 0    # transitions handed to the worker (executor thread only)
@@ -189,6 +295,37 @@ class LearnerNode(Node):
         names = ', '.join(r.namespace for r in self.robots)
         self.get_logger().info(f'task {task}, algo {self.config.algo}, robots {names}; '
                                f'writing to {self.out_dir}')
+
+    def _restart_report(self, previous: dict) -> dict:
+        """
+        Count what a previous run of this out_dir ingested after its last checkpoint.
+
+        Those transitions died with it (a SIGKILL keeps only the last complete checkpoint and
+        replay); they are counted in ``restart.lost_transitions``, never silently gone.
+        """
+        if not previous:
+            return {}
+
+        def count(value) -> int:
+            try:
+                return max(int(value or 0), 0)
+            except (TypeError, ValueError):
+                return 0  # a status.json damaged by hand: nothing to carry over
+        earlier, robots = previous.get('restart'), previous.get('robots')
+        robots = robots if isinstance(robots, dict) else {}
+        before = count(previous.get('env_steps'))
+        behind = max(before - self.core.env_steps, 0)
+        report = {'previous_env_steps': before, 'resumed_env_steps': self.core.env_steps,
+                  'lost_transitions': behind + count(
+                      earlier.get('lost_transitions') if isinstance(earlier, dict) else 0),
+                  'last_episodes': {ns: r.get('last_episode') for ns, r in robots.items()
+                                    if isinstance(r, dict) and r.get('last_episode') is not None}}
+        if behind:
+            self.get_logger().warning(
+                f'the previous run had ingested {before} transitions, the last checkpoint '
+                f'{self.core.env_steps}: {behind} transitions were lost with it (counted in '
+                f'restart.lost_transitions)')
+        return report
 
     # -- executor thread ------------------------------------------------------------------
     def on_message(self, robot: Robot, kind: str, msg) -> None:
@@ -264,16 +401,22 @@ class LearnerNode(Node):
                 'last_eval': self.last_eval,
                 'lead': round(self.lead(), 1),
                 'lost_transitions': lost, 'announced_transitions': announced,
-                'resumed_from': core.resumed_from, 'bags': self.bag_reports, 'robots': robots,
-                'time': time.time()}
+                'resumed_from': core.resumed_from, 'restart': self.restart,
+                'output_error': self.output.error, 'write_failures': self.output.failures,
+                'bags': self.bag_reports, 'robots': robots, 'time': time.time()}
 
-    def publish_status(self) -> None:
-        status = self.status()
+    def _write_status(self, status: dict) -> None:
         tmp = self.out_dir / 'status.json.tmp'
         tmp.write_text(json.dumps(status, indent=1))
         os.replace(tmp, self.out_dir / 'status.json')
-        main = DiagnosticStatus(level=DiagnosticStatus.OK, name='learner',
-                                message='done' if self.done else 'training',
+
+    def publish_status(self) -> None:
+        status = self.status()
+        self.output.write('status.json', lambda: self._write_status(status))
+        error = self.output.error
+        main = DiagnosticStatus(level=DiagnosticStatus.ERROR if error else DiagnosticStatus.OK,
+                                name='learner',
+                                message=error or ('done' if self.done else 'training'),
                                 hardware_id=self.get_fully_qualified_name())
         main.values = [KeyValue(key=k, value=json.dumps(v) if isinstance(v, (dict, list))
                                 else str(v)) for k, v in status.items() if k != 'robots']
@@ -285,23 +428,56 @@ class LearnerNode(Node):
                 values=[KeyValue(key=k, value=str(v)) for k, v in counts.items()]))
         msg.header.stamp = self.get_clock().now().to_msg()
         self.status_pub.publish(msg)
+        self.diagnostics_pub.publish(wire.prefixed_diagnostics(msg, self.get_name()))
 
     # -- worker thread --------------------------------------------------------------------
     def _announce(self) -> None:
-        self.actor_path = str(self.core.save_actor())
-        self.actor_updates = self.core.updates
-        self.announcements.put(self.actor_path)
+        if not self.output.due('actor'):
+            return
+        paths = []
+        if self.output.write('actor', lambda: paths.append(self.core.save_actor())):
+            self.actor_path = str(paths[0])
+            self.actor_updates = self.core.updates
+            self.announcements.put(self.actor_path)
 
     def _checkpoint(self) -> None:
-        self.core.save_checkpoint()
-        self.checkpoint_updates = self.core.updates
+        if self.output.due('checkpoint') and self.output.write('checkpoint',
+                                                               self.core.save_checkpoint):
+            self.checkpoint_updates = self.core.updates
+
+    BAGS_READ = 'bags_read.json'
 
     def _load_bags(self) -> None:
+        """
+        Read the bags into the replay, but none that the resumed checkpoint already holds.
+
+        ``bags_read.json`` maps each bag read to the env_steps count right after it; it is
+        written before any checkpoint can include the bag, and a bag is skipped only when the
+        resumed checkpoint's count reaches that mark, so a restart neither reads a bag twice
+        nor forgets one that died with an unsaved replay.
+        """
         if not self.bags:
             return
+        record_path = self.out_dir / self.BAGS_READ
+        record = {}
+        if self.core.resumed_from:
+            try:
+                record = json.loads(record_path.read_text())
+            except (OSError, ValueError):
+                record = {}
+        todo = []
+        for bag in self.bags:
+            key = str(Path(bag).resolve())
+            mark = record.get(key) if isinstance(record, dict) else None
+            if isinstance(mark, int) and self.core.env_steps >= mark:
+                self.get_logger().info(f'bag {bag}: already in the resumed replay, not read '
+                                       f'again')
+            else:
+                todo.append(bag)
+        if not todo:
+            return
         try:
-            episodes, reports, assembled = episodes_from_bags(self.bags, self.spec,
-                                                              self.patience)
+            episodes, reports, assembled = episodes_from_bags(todo, self.spec, self.patience)
         except BagError as exc:
             raise LearnerFailed(f'bag refused: {exc}') from None
         for report in reports:
@@ -312,7 +488,15 @@ class LearnerNode(Node):
                             for r, a in zip(reports, assembled)]
         self.get_logger().info(f'{len(episodes)} episodes, '
                                f'{sum(e.steps for e in episodes)} transitions from '
-                               f'{len(self.bags)} bag(s)')
+                               f'{len(todo)} bag(s)')
+        record = {**(record if isinstance(record, dict) else {}),
+                  **{str(Path(bag).resolve()): self.core.env_steps for bag in todo}}
+
+        def write_record():
+            tmp = record_path.with_name(record_path.name + '.tmp')
+            tmp.write_text(json.dumps(record, indent=1))
+            os.replace(tmp, record_path)
+        self.output.write(self.BAGS_READ, write_record)
 
     def _drain(self, timeout: float) -> None:
         try:
@@ -334,6 +518,12 @@ class LearnerNode(Node):
             self._ready.set()
             while not self._stop.is_set():
                 self._drain(0.0 if self.core.pending_updates else 0.05)
+                # A write that failed (full or read-only disk) is retried even when no
+                # update is owed, so the files catch up as soon as the disk can take them.
+                if self.output.pending('actor'):
+                    self._announce()
+                if self.output.pending('checkpoint'):
+                    self._checkpoint()
                 if self.core.due_for_eval():
                     self._evaluate()
                 if self.core.pending_updates:
@@ -357,7 +547,15 @@ class LearnerNode(Node):
             self.failure = exc
 
     def _evaluate(self) -> None:
-        row = self.core.evaluate()
+        rows = []
+        # The row stays in memory when progress.csv cannot be written; the next one that can
+        # be written brings every row.
+        self.output.write('progress.csv', lambda: rows.append(self.core.evaluate()))
+        if not rows:
+            if not self.core.rows:
+                return
+            rows.append(self.core.rows[-1])
+        row = rows[0]
         self.last_eval = {k: row[k] for k in ('env_steps', 'updates', 'wall_s', 'eval_success')}
         self.get_logger().info(f'eval at {row["env_steps"]} env steps, {row["updates"]} '
                                f'updates: success {row["eval_success"]:.2f}')
@@ -383,6 +581,7 @@ def main(args=None):
     try:
         node = LearnerNode()
     except StartupError as exc:
+        rclpy.logging.get_logger('learner_node').fatal(str(exc))  # rosout and the log file
         print(f'learner_node: {exc}', file=sys.stderr)
         rclpy.try_shutdown()
         sys.exit(2)

@@ -14,7 +14,7 @@ import sys
 import time
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
@@ -22,7 +22,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from sim_bridge import wire
-from dnce_ros.data.bags import BagWriter, learner_topics, robot_namespaces
+from dnce_ros.data.bag_topics import learner_topics, robot_namespaces
+from dnce_ros.data.bag_writer import BagWriter
 
 MSG_CLASSES = {'observation': JointState, 'action': JointState, 'goal': PoseStamped,
                'episode_end': DiagnosticArray}
@@ -48,12 +49,27 @@ class RecorderNode(Node):
         self.writer = BagWriter(out, [(t, msgtype, wire.LEARNER_TOPICS[kind][1])
                                       for t, kind, msgtype in topics], storage)
         for topic, kind, _ in topics:
-            qos = wire.GOAL_RECORD_QOS if kind == 'goal' else wire.INGEST_QOS
-            self.create_subscription(MSG_CLASSES[kind], topic,
-                                     lambda data, topic=topic: self.writer.write(
-                                         topic, time.time_ns(), data), qos, raw=True)
+            def write(data, topic=topic):
+                self.writer.write(topic, time.time_ns(), data)
+            if kind == 'goal':  # from publishers of any QoS, with the latched history
+                wire.AnyQosSubscription(self, PoseStamped, topic, write,
+                                        depth=wire.GOAL_RECORD_QOS.depth, raw=True)
+                continue
+            self.create_subscription(MSG_CLASSES[kind], topic, write, wire.INGEST_QOS,
+                                     raw=True)
         self.create_timer(period, self.writer.flush)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, wire.DIAGNOSTICS_TOPIC,
+                                                     wire.DIAGNOSTICS_QOS)
+        self.create_timer(1.0, self.publish_diagnostics)
         self.get_logger().info(f'recording {len(topics)} topics to {out} ({storage})')
+
+    def publish_diagnostics(self) -> None:
+        counts = dict(self.writer.counts)
+        status = wire.diagnostic_status(
+            f'{self.get_name()}: recorder', DiagnosticStatus.OK,
+            f'{sum(counts.values())} messages written', counts, self.get_namespace())
+        self.diagnostics_pub.publish(wire.diagnostics_message(
+            [status], self.get_clock().now().to_msg()))
 
     def close(self) -> dict:
         self.writer.close()
@@ -65,10 +81,12 @@ def main(args=None):
     try:
         node = RecorderNode()
     except (ValueError, OSError) as exc:
+        rclpy.logging.get_logger('bag_recorder').fatal(str(exc))
         print(f'bag_recorder: {exc}', file=sys.stderr)
         rclpy.try_shutdown()
         sys.exit(2)
     except Exception as exc:  # rosbags WriterError: the bag exists
+        rclpy.logging.get_logger('bag_recorder').fatal(str(exc))
         print(f'bag_recorder: {exc}', file=sys.stderr)
         rclpy.try_shutdown()
         sys.exit(2)

@@ -63,8 +63,7 @@ def run_goals(client: DemoClient, group: ProcessGroup, goals: np.ndarray,
     """Reset, send one goal, wait for its episode to end; repeat. One result per goal."""
     results = []
     for goal in goals:
-        future = client.reset_client.call_async(Trigger.Request())
-        wait_until(future.done, 10.0, client.spin_for, group, 'the reset service')
+        _reset(client, group)
         seen = len(client.ends)
         client.goal_pub.publish(wire.pose_message(goal, client.get_clock().now().to_msg()))
         wait_until(lambda: any(e['reason'] != 'reset' for e in client.ends[seen:]),
@@ -74,6 +73,20 @@ def run_goals(client: DemoClient, group: ProcessGroup, goals: np.ndarray,
         if progress is not None:
             progress(results)
     return results
+
+
+def _reset(client: DemoClient, group: ProcessGroup, attempts: int = 6) -> None:
+    # A service reply sent before the server has matched our reply reader is lost (DDS
+    # discovery on a loaded machine); a reset is safe to ask for again.
+    for attempt in range(attempts):
+        future = client.reset_client.call_async(Trigger.Request())
+        try:
+            wait_until(future.done, 5.0, client.spin_for, group, 'the reset service')
+            return
+        except TimeoutError:
+            client.reset_client.remove_pending_request(future)
+            if attempt == attempts - 1:
+                raise
 
 
 def wait_for_graph(client: DemoClient, group: ProcessGroup, timeout: float = 60.0) -> None:
@@ -88,12 +101,14 @@ def wait_for_graph(client: DemoClient, group: ProcessGroup, timeout: float = 60.
 
 
 def run_demo(task: str = 'fetch_reach', goals: int = 20, checkpoint: str = '', seed: int = 0,
-             log_dir=None, quiet: bool = False) -> dict:
+             log_dir=None, quiet: bool = False, record: str = '') -> dict:
     env = ros_environment()
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
     from tqdm import tqdm
     with ProcessGroup() as group:
-        group.start('sim_bridge', {'task': task, 'seed': seed}, env=env, log_dir=log_dir)
+        group.start('sim_bridge', {'task': task, 'seed': seed,
+                                   **({'record': str(record)} if record else {})},
+                    env=env, log_dir=log_dir)
         group.start('policy_node', {'task': task, 'checkpoint': checkpoint}, env=env,
                     log_dir=log_dir)
         rclpy.init()

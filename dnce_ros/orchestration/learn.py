@@ -52,9 +52,9 @@ def first_reaching(rows: list[dict], threshold: float) -> dict | None:
 
 
 def start_learner(group: ProcessGroup, out_dir: Path, env: dict, log_dir, **params):
-    from dnce_ros.nodes.learner_node import OVERRIDES
-    from rclpy.parameter import Parameter
-    params = {k: float(v) if OVERRIDES.get(k) == Parameter.Type.DOUBLE else v
+    from training.config import coerce, ros_fields
+    config_keys = {name for name, _, _ in ros_fields()}
+    params = {k: coerce(k, v) if k in config_keys else v
               for k, v in params.items() if v is not None and v != ''}
     return group.start('learner_node', {'out_dir': str(out_dir), 'status_period': 0.5,
                                         **params}, env=env, log_dir=log_dir)
@@ -72,8 +72,11 @@ def start_robots(group: ProcessGroup, task: str, robots: int, actor: str, seed: 
     discovered it are then counted as joining late (``joined_mid_episode``), never unknown.
     """
     for i in range(robots):
+        # Full episodes, as `dnce train` collects them (the paper's fixed-length episodes):
+        # ending on success would change what the learner's replay holds.
         group.start('sim_bridge', {'task': task, 'seed': seed * 100_003 + i * 10_007,
-                                   'auto_reset': True, 'sample_goals': True},
+                                   'auto_reset': True, 'sample_goals': True,
+                                   'end_on_success': False},
                     namespace=f'/robot_{i}', env=env, log_dir=log_dir)
     if learner_dir is not None and robots:
         def matched():

@@ -27,9 +27,34 @@ def ros_environment(domain_id: int | None = None) -> dict[str, str]:
     return env
 
 
+def clock_topic(namespace: str) -> str:
+    """Return the clock topic of a robot namespace (``/clock`` for the root)."""
+    namespace = '/' + namespace.strip('/')
+    return '/clock' if namespace == '/' else f'{namespace}/clock'
+
+
 def domain_id_for(seed: int) -> int:
     # 1..101 are valid for Fast DDS on every platform; avoid 0, the default others use.
     return 1 + seed % 101
+
+
+def node_command(executable: str, params: dict | None = None, namespace: str = '',
+                 extra_args: list[str] | None = None) -> list[str]:
+    """Return the command line that starts a node, with its parameters and remaps."""
+    cmd = [sys.executable, '-m', MODULES[executable], '--ros-args']
+    for key, value in (params or {}).items():
+        if value is None or value == '':
+            continue  # the node's default; rcl cannot parse an empty override
+        if isinstance(value, bool):
+            value = str(value).lower()
+        elif isinstance(value, (list, tuple)):
+            value = f'[{", ".join(str(v) for v in value)}]'  # a YAML list, as rcl reads it
+        cmd += ['-p', f'{key}:={value}']
+    if namespace:
+        # Every robot's sim publishes the absolute /clock: where several share a domain,
+        # each robot's clock (and its nodes' use_sim_time) lives in its own namespace.
+        cmd += ['-r', f'__ns:={namespace}', '-r', f'/clock:={clock_topic(namespace)}']
+    return cmd + list(extra_args or [])
 
 
 class NodeProcess:
@@ -37,16 +62,7 @@ class NodeProcess:
                  env: dict | None = None, log_dir: Path | None = None,
                  extra_args: list[str] | None = None):
         self.name = executable + (namespace.replace('/', '_') if namespace else '')
-        cmd = [sys.executable, '-m', MODULES[executable], '--ros-args']
-        for key, value in (params or {}).items():
-            if value is None or value == '':
-                continue  # the node's default; rcl cannot parse an empty override
-            if isinstance(value, bool):
-                value = str(value).lower()
-            cmd += ['-p', f'{key}:={value}']
-        if namespace:
-            cmd += ['-r', f'__ns:={namespace}']
-        cmd += extra_args or []
+        cmd = node_command(executable, params, namespace, extra_args)
         self.log_path = None
         out = subprocess.DEVNULL
         if log_dir is not None:

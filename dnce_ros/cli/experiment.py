@@ -1,0 +1,111 @@
+"""``dnce experiment NAME``: the paper's claims as named, resumable grids (docs/EXPERIMENTS.md)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from dnce_ros.cli.common import err
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser('experiment', help="reproduce a paper claim as a grid of tasks x "
+                       "algorithms x seeds (--list shows them)")
+    p.add_argument('name', nargs='?', help='experiment name (see --list)')
+    p.add_argument('--list', action='store_true', help='list the experiments and exit')
+    p.add_argument('--seeds', default=None,
+                   help='N (seeds 0..N-1), a range A-B or a list A,B,C (default: 5 seeds)')
+    p.add_argument('--steps', type=int, default=None,
+                   help="env steps per run (default: the experiment's stated budget)")
+    p.add_argument('--out', default='runs/experiments',
+                   help='root directory of runs and results (default runs/experiments)')
+    p.add_argument('--resume', action='store_true',
+                   help='continue a grid in --out: finished runs are kept, killed runs resume '
+                   'from their checkpoint; refused if the grid or config differs')
+    p.add_argument('--ray', nargs='?', const='local', default=None, metavar='ADDRESS',
+                   help='run each (task, algorithm, seed batch) as a Ray task: a local Ray '
+                   'without ADDRESS, else the cluster at host:port')
+    p.add_argument('--paper-scale', action='store_true',
+                   help="the paper's budget: Table 1 config and its env steps (1e6 for the "
+                   'robot tasks), instead of the reduced budget of this machine')
+    p.add_argument('--no-train', action='store_true',
+                   help='measure only the runs that have finished training (shared with other '
+                   'grids); the others count as missing seeds')
+    p.add_argument('--aggregate', action='store_true',
+                   help='only aggregate the runs measured so far (results.csv, figures)')
+    p.add_argument('--device', default=None, help='torch device (default: CUDA if present)')
+    p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    p.set_defaults(func=run)
+
+
+def parse_seeds(text: str | None) -> list[int] | None:
+    """'5' -> 0..4, '2-4' -> 2, 3, 4, '0,3,7' -> those; ValueError on anything else."""
+    if text is None:
+        return None
+    text = text.strip()
+    try:
+        if ',' in text:
+            seeds = [int(s) for s in text.split(',') if s.strip()]
+        elif '-' in text.lstrip('-'):
+            low, high = (int(s) for s in text.split('-', 1))
+            seeds = list(range(low, high + 1))
+        else:
+            count = int(text)
+            if count < 1:
+                raise ValueError
+            seeds = list(range(count))
+    except ValueError:
+        raise ValueError(f'--seeds takes N, A-B or A,B,C with integers >= 0, got {text!r}') \
+            from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise ValueError(f'--seeds must name distinct seeds >= 0, got {text!r}')
+    return seeds
+
+
+def run(args) -> int:
+    from training import experiments
+    if args.list:
+        for exp in experiments.EXPERIMENTS.values():
+            algos = sorted({c.algo for c in exp.cells})
+            tasks = sorted({c.task for c in exp.cells})
+            print(f'{exp.name:<16} {exp.figure:<34} {len(exp.cells)} cells x {exp.seeds} seeds, '
+                  f'{exp.steps} steps (paper: {exp.paper_steps or "none trained"}); '
+                  f'tasks {",".join(tasks)}; '
+                  f'algos {",".join(algos)}\n{"":<17}{exp.claim}')
+        return 0
+    if not args.name:
+        err('experiment', 'give an experiment NAME or --list; valid experiments: '
+            + ', '.join(experiments.EXPERIMENTS))
+        return 2
+    try:
+        exp = experiments.get(args.name)
+        if args.paper_scale:
+            exp = exp.paper_scale()
+        seeds = parse_seeds(args.seeds)
+    except (KeyError, ValueError) as exc:
+        err('experiment', exc.args[0])
+        return 2
+    if args.steps is not None and args.steps < 1:
+        err('experiment', f'--steps must be >= 1, got {args.steps}')
+        return 2
+    try:
+        if args.aggregate:
+            if not (Path(args.out) / exp.name / 'grid.json').exists():
+                err('experiment', f'nothing to aggregate: {Path(args.out) / exp.name} has no '
+                    f'grid.json (run `dnce experiment {exp.name} --out {args.out}` first)')
+                return 2
+            result = experiments.aggregate(exp, args.out, seeds, args.steps)
+        else:
+            result = experiments.run_grid(exp, args.out, seeds, args.steps, args.resume,
+                                          args.ray, device=args.device,
+                                          progress=not args.no_progress,
+                                          train_missing=not args.no_train)
+    except (experiments.GridMismatch, ConnectionError, ValueError) as exc:
+        err('experiment', str(exc).splitlines()[0])
+        return 2
+    print(experiments.summary_table(result))
+    for cell in result['incomplete']:
+        print(f'PARTIAL: {cell[0]} {cell[1]} {cell[2]}: {cell[3]}/{result["seeds_expected"]} '
+              f'seeds measured')
+    print(json.dumps({'experiment': exp.name, 'results': result['results'],
+                      'complete': not result['incomplete'], 'figures': result['figures']}))
+    return 0

@@ -1,0 +1,92 @@
+"""
+The whole of policy_node's decision making, without ROS: goal -> state -> command.
+
+``PolicyController`` holds the actor (``GoalReachingPolicy``), the goal's outcome tracker, the
+stop latch and the workspace, and turns each state into a ``Command`` (the action, its twist,
+the gripper channel and, when this state decided it, the goal's outcome). The node only
+converts messages and publishes what it is handed.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from sim_bridge import health
+from sim_bridge.tasks import TaskSpec
+from dnce_ros.control.commands import (GoalOutcome, GoalTracker, Workspace, ee_position_of,
+                                       twist_command)
+from dnce_ros.control.policy import GoalReachingPolicy
+
+
+@dataclasses.dataclass
+class Command:
+    action: np.ndarray
+    twist: np.ndarray | None  # linear velocity, m/s in world; None for discrete tasks
+    gripper: float | None     # the action's gripper channel, for tasks that have one
+    outcome: GoalOutcome | None = None
+
+
+class PolicyController:
+    """Answer states with commands for the current goal; stop and cancel are honoured."""
+
+    def __init__(self, spec: TaskSpec, actor, deterministic: bool, seed: int,
+                 workspace: Workspace, timeout_steps: int = 0):
+        self.spec = spec
+        self.policy = GoalReachingPolicy(spec, actor, deterministic, seed)
+        self.tracker = GoalTracker(spec, timeout_steps)
+        self.workspace = workspace
+        self.stopped = False
+        self.gripper_index = (spec.action_labels.index('gripper')
+                              if 'gripper' in spec.action_labels else None)
+        self.observations = health.Meter()
+        self.actions = health.Meter()
+        self.rejected: dict[str, int] = {}
+
+    def reject(self, kind: str) -> None:
+        self.rejected[kind] = self.rejected.get(kind, 0) + 1
+
+    @property
+    def has_goal(self) -> bool:
+        return self.policy.goal is not None
+
+    def set_goal(self, position) -> GoalOutcome | None:
+        """Accept a goal (ValueError says why not); return the replaced goal's outcome."""
+        self.policy.set_goal_position(position)
+        return self.tracker.new_goal(position)
+
+    def cancel(self) -> GoalOutcome | None:
+        """Drop the goal: no command is sent until the next one."""
+        self.policy.goal = None
+        self.policy.goal_position = None
+        return self.tracker.cancel()
+
+    def zero(self) -> Command:
+        """Return the all-zero command (stop, cancel)."""
+        action = np.zeros(self.spec.action_dim)
+        twist = None if twist_command(self.spec, action, np.zeros(3), self.workspace) is None \
+            else np.zeros(3)
+        return Command(action, twist, 0.0 if self.gripper_index is not None else None)
+
+    def command(self, state: np.ndarray, key: int, actor_input=None,
+                twist: bool = True) -> Command | None:
+        """
+        Return the command for a state vector (stamp ``key``), or None without a goal.
+
+        ``actor_input`` is what the actor sees when it is not the state vector (the camera
+        frame of an image task); the state vector still decides the goal's outcome.
+        ``twist=False`` skips the Cartesian command (nobody listens to it).
+        """
+        if not self.has_goal:
+            return None
+        outcome = None if self.spec.is_image and state is None \
+            else self.tracker.observe(state, key)
+        action = self.policy.act(state if actor_input is None else actor_input)
+        if self.stopped:
+            action = np.zeros_like(action)
+        # Without a state vector (an image task's frame came alone) there is no position to
+        # keep inside the workspace: no twist rather than one clamped against a guess.
+        velocity = None if state is None or not twist else twist_command(
+            self.spec, action, ee_position_of(self.spec, state), self.workspace)
+        gripper = None if self.gripper_index is None else float(action[self.gripper_index])
+        return Command(action, velocity, gripper, outcome)

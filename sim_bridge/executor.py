@@ -1,0 +1,57 @@
+"""How every node of the package is spun."""
+import threading
+
+import rclpy.executors
+import rclpy.parameter
+
+
+def spin(node) -> None:
+    """
+    Spin a node on its own SingleThreadedExecutor.
+
+    rclpy 7.1.6's experimental EventsExecutor was tried for the control path and dropped: with
+    it neither sim_bridge nor policy_node completed a lockstep episode (docs/RESULTS.md).
+    """
+    executor = rclpy.executors.SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    finally:
+        executor.remove_node(node)
+
+
+class ControlPath:
+    """
+    A hidden node with nothing but the control path on it, spun by its own executor thread.
+
+    rclpy's executor rebuilds its wait set from every subscription, timer and service of its
+    nodes for each message it dispatches, in Python. A managed node with parameter,
+    lifecycle and diagnostics entities pays for all of them on every observation; the
+    observation subscription and the command publishers on this entity-free sibling (same
+    namespace and remaps, ``_<owner>_control``, hidden from ``ros2 node list``) do not.
+    Callbacks then run in this thread: the owner guards what both threads touch.
+    """
+
+    def __init__(self, owner):
+        name = f'_{owner.get_name()}_control'
+        self.node = rclpy.create_node(
+            name, namespace=owner.get_namespace(), context=owner.context,
+            cli_args=['--ros-args', '-r', f'__node:={name}'],  # not the owner's __node remap
+            start_parameter_services=False, enable_rosout=False,
+            parameter_overrides=[rclpy.parameter.Parameter('start_type_description_service',
+                                                           value=False)])
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=owner.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, name=name, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            self.executor.spin()
+        except (rclpy.executors.ExternalShutdownException, rclpy.executors.ShutdownException):
+            pass
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=5.0)
+        self._thread.join(timeout=5.0)
+        self.node.destroy_node()

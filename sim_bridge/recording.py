@@ -1,0 +1,115 @@
+"""
+Offscreen recordings of a task's run: what ``dnce demo --record FILE.gif`` writes.
+
+Each frame is the MuJoCo scene from a fixed camera with the goal drawn into it as a
+translucent green sphere (success radius) around a solid dot at the goal point, so a reader
+sees where the robot is meant to go. Frames are rendered offscreen (``MUJOCO_GL=egl`` on
+machines without a display) and the GIF is rewritten atomically after every episode, so a
+recording that is cut short (a killed demo) still holds every finished episode.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+# Free-camera placement (lookat, distance, azimuth, elevation) per task family, chosen so
+# that the whole goal box is in view.
+CAMERAS = {
+    'fetch_reach': ((1.2, 0.75, 0.6), 1.5, 90.0, -20.0),
+    'fetch_push': ((1.3, 0.75, 0.45), 1.2, 90.0, -35.0),
+    'sawyer_push': ((0.0, 0.7, 0.1), 1.1, -60.0, -30.0),
+    'sawyer_bin': ((0.05, 0.7, 0.1), 1.1, -60.0, -30.0),
+}
+
+
+class RecordingUnavailable(ValueError):
+    """The task or the path cannot be recorded (the message says which and why)."""
+
+
+def check_record_path(path: str | Path) -> Path:
+    """Return ``path`` if a GIF can be written there; RecordingUnavailable says why not."""
+    path = Path(path)
+    if path.suffix.lower() != '.gif':
+        raise RecordingUnavailable(f'--record {path}: the recording is a GIF, name it *.gif')
+    parent = path.parent if str(path.parent) else Path('.')
+    if not parent.is_dir():
+        raise RecordingUnavailable(f'--record {path}: directory {parent} does not exist')
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise RecordingUnavailable(f'--record {path}: {path if path.exists() else parent} '
+                                   'is not writable')
+    return path
+
+
+def vector_task_name(spec) -> str:
+    return spec.vector_task or spec.name
+
+
+def check_recordable(spec) -> None:
+    if vector_task_name(spec) not in CAMERAS:
+        raise RecordingUnavailable(
+            f'{spec.name} has no MuJoCo scene to record; recordable tasks: '
+            f'{", ".join(CAMERAS)} and their image variants')
+
+
+class GifRecorder:
+    """Render ``env`` after every step and keep the frames; ``flush`` writes the GIF."""
+
+    def __init__(self, env, path: str | Path, size=(240, 320), max_frames: int = 600,
+                 frame_s: float | None = None):
+        from sim_bridge.images import FrameRenderer
+        spec = env.spec_
+        check_recordable(spec)
+        self.path = check_record_path(path)
+        self.env = getattr(env, 'task', env)  # an image task renders its state task's scene
+        self.spec = spec
+        self.max_frames = max_frames
+        # GIF delays are whole centiseconds; real-time playback, but never below 20 ms.
+        self.frame_ms = max(20, int(round(1000 * (frame_s or spec.control_dt) / 10)) * 10)
+        self.frames: list[np.ndarray] = []
+        self.dropped = 0
+        self.renderer = FrameRenderer(spec.name, self.env.model, (*size, 3),
+                                      *CAMERAS[vector_task_name(spec)])
+
+    def _draw_goal(self) -> None:
+        import mujoco
+        scene = self.renderer._renderer.scene
+        goal = np.asarray(self.env.goal_position, dtype=np.float64)
+        radius = self.spec.success_threshold
+        for size, rgba in ((radius, (0.1, 0.9, 0.2, 0.3)), (0.012, (0.1, 0.9, 0.2, 1.0))):
+            if scene.ngeom >= scene.maxgeom:
+                return
+            mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE,
+                                np.array([size, size, size]), goal, np.eye(3).ravel(),
+                                np.array(rgba, dtype=np.float32))
+            scene.ngeom += 1
+
+    def capture(self) -> None:
+        """Render the current state with the goal drawn in (call after each step)."""
+        if len(self.frames) >= self.max_frames:
+            self.dropped += 1
+            return
+        r = self.renderer
+        r._renderer.update_scene(self.env.data, camera=r.camera, scene_option=r.option)
+        self._draw_goal()
+        self.frames.append(r._renderer.render().copy())
+
+    def flush(self) -> None:
+        """Write every frame so far to the GIF (atomically: a reader never sees half a file)."""
+        if not self.frames:
+            return
+        from PIL import Image
+        images = [Image.fromarray(f) for f in self.frames]
+        tmp = self.path.with_name(self.path.name + '.tmp')
+        try:
+            images[0].save(tmp, format='GIF', save_all=True, append_images=images[1:],
+                           duration=self.frame_ms, loop=0, optimize=True)
+            os.replace(tmp, self.path)
+        except BaseException:  # a shutdown signal mid-write: keep the last whole GIF only
+            tmp.unlink(missing_ok=True)
+            raise
+
+    def close(self) -> None:
+        self.flush()
+        self.renderer.close()

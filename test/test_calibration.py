@@ -1,0 +1,101 @@
+"""Calibration measures of training.calibration against hand-computed values."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from training import calibration
+
+
+def test_eq6_weights_bins_by_the_geometric_prior_with_the_catch_all_last():
+    # gamma = 0.5, h = 3: prior (1-g), (1-g) g, g^2 = 0.5, 0.25, 0.25.
+    assert calibration.geometric_prior(3, 0.5) == pytest.approx([0.5, 0.25, 0.25])
+    dist = calibration.eq6_distribution([[1.0, 1.0, 1.0], [2.0, 0.0, 1.0]], 0.5)
+    # Row 2: weighted 1, 0, 0.25 -> 0.8, 0, 0.2.
+    np.testing.assert_allclose(dist, [[0.5, 0.25, 0.25], [0.8, 0.0, 0.2]])
+    # Any leading shape, rows sum to one, a per-row factor changes nothing.
+    ratios = np.random.default_rng(0).random((4, 5, 21)) + 0.01
+    out = calibration.eq6_distribution(ratios, 0.99)
+    np.testing.assert_allclose(out.sum(-1), 1.0)
+    np.testing.assert_allclose(calibration.eq6_distribution(ratios * 7.0, 0.99), out)
+
+
+@pytest.mark.parametrize('ratios, gamma, match', [
+    ([[1.0, -1.0]], 0.9, '>= 0'),
+    ([[1.0, np.nan]], 0.9, 'finite'),
+    ([[0.0, 0.0], [1.0, 1.0]], 0.9, r'rows \[\[0\]\] are all zero'),
+    ([[1.0]], 0.9, 'h >= 2'),
+    ([[1.0, 1.0]], 1.0, 'gamma'),
+])
+def test_eq6_refuses_bad_input(ratios, gamma, match):
+    with pytest.raises(ValueError, match=match):
+        calibration.eq6_distribution(ratios, gamma)
+
+
+def test_reliability_by_hand():
+    result = calibration.reliability([0.05, 0.15, 0.95, 1.0], [0, 1, 1, 1])
+    # Bins 0, 1 and 9 (1.0 goes in the last bin): gaps 0.05, 0.85 and |0.975 - 1| twice.
+    assert result['ece'] == pytest.approx((0.05 + 0.85 + 2 * 0.025) / 4)
+    assert result['bin_count'].tolist() == [1, 1, 0, 0, 0, 0, 0, 0, 0, 2]
+    assert result['bin_confidence'][9] == pytest.approx(0.975)
+    assert result['bin_frequency'][1] == 1.0
+    assert np.isnan(result['bin_confidence'][4])
+    np.testing.assert_allclose(result['bin_edges'], np.linspace(0, 1, 11))
+
+
+@pytest.mark.parametrize('predicted, observed, match', [
+    ([0.5, 1.2], [0, 1], r'\[0, 1\]'),
+    ([0.5], [0, 1], 'observed has 2'),
+    ([0.5], [2], '0/1'),
+    ([], [], 'at least one'),
+])
+def test_reliability_refuses_bad_input(predicted, observed, match):
+    with pytest.raises(ValueError, match=match):
+        calibration.reliability(predicted, observed)
+
+
+def test_offset_ece_by_hand():
+    dist = [[0.5, 0.3, 0.2], [0.1, 0.1, 0.8]]
+    # Offsets 1 and 5 (5 >= h = 3 is the catch-all).
+    result = calibration.offset_ece(dist, [1, 5])
+    # k = 1: P(H<=1) = 0.5, 0.1 against 1, 0 -> gaps 0.5, 0.1 -> 0.3.
+    # k = 2: P(H<=2) = 0.8, 0.2 against 1, 0 -> gaps 0.2, 0.2 -> 0.2.
+    assert [k for k, _ in result['per_k']] == [1, 2]
+    assert [e for _, e in result['per_k']] == pytest.approx([0.3, 0.2])
+    assert result['ece'] == pytest.approx(0.25)
+    assert result['confusion'].tolist() == [[1, 0, 0], [0, 0, 0], [0, 0, 1]]
+    assert result['pooled']['bin_count'].sum() == 4
+    # A goal never reached (inf) is the catch-all, as is any offset >= h.
+    same = calibration.offset_ece(dist, [1, np.inf])
+    assert same['ece'] == pytest.approx(0.25)
+
+
+@pytest.mark.parametrize('dist, offsets, match', [
+    ([[0.5, 0.4]], [1], 'sum to 1'),
+    ([[0.5, 0.5]], [0], '>= 1'),
+    ([[0.5, 0.5]], [1.5], 'whole'),
+    ([[0.5, 0.5]], [1, 2], '2 values for 1'),
+    ([0.5, 0.5], [1], r'\(N, h\)'),
+])
+def test_offset_ece_refuses_bad_input(dist, offsets, match):
+    with pytest.raises(ValueError, match=match):
+        calibration.offset_ece(dist, offsets)
+
+
+def test_plot_reliability_writes_png_for_both_results(tmp_path):
+    dist = calibration.eq6_distribution(np.random.default_rng(1).random((50, 6)) + 0.1, 0.9)
+    offsets = np.random.default_rng(2).integers(1, 9, 50)
+    for name, result in (('a.png', calibration.offset_ece(dist, offsets)),
+                         ('sub/b.png', calibration.reliability([0.2, 0.7], [0, 1]))):
+        calibration.plot_reliability(result, tmp_path / name, 'title')
+        assert (tmp_path / name).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    with pytest.raises(ValueError, match='reliability'):
+        calibration.plot_reliability({'x': 1}, tmp_path / 'c.png', '')
+
+
+def test_calibration_imports_no_torch():
+    code = 'import sys, training.calibration; print("torch" in sys.modules)'
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == 'False'

@@ -1,0 +1,71 @@
+"""Checkpoint format version and provenance: what is written, and what is refused and why."""
+import dataclasses
+import json
+
+import pytest
+from safetensors.numpy import save_file
+
+from dnce_ros.control.policy import default_checkpoint, load_actor
+from sim_bridge.tasks import get_spec
+from training import checkpoint
+from training.networks import TanhGaussianActor
+
+SPEC = get_spec('fetch_reach')
+
+
+def _save_actor(path, task='fetch_reach'):
+    spec = get_spec(task)
+    actor = TanhGaussianActor(spec.obs_dim, spec.action_dim, (8,))
+    checkpoint.save(path, {'actor': actor}, {}, {'task': task, 'config': {'hidden': [8]}})
+
+
+def test_every_save_records_format_package_and_layout(tmp_path):
+    _save_actor(tmp_path / 'a.safetensors')
+    _, meta = checkpoint.read_numpy(tmp_path / 'a.safetensors')
+    assert meta['format'] == checkpoint.FORMAT_VERSION
+    assert set(meta['package']) == {'version', 'commit'} and meta['package']['version']
+    assert meta['layout']['state_labels'] == list(SPEC.state_labels)
+    assert meta['layout']['hash'] == checkpoint.layout_of(SPEC)['hash']
+
+
+def test_the_layout_hash_changes_with_any_label():
+    renamed = dataclasses.replace(SPEC, state_labels=SPEC.state_labels[::-1])
+    assert checkpoint.layout_of(renamed)['hash'] != checkpoint.layout_of(SPEC)['hash']
+
+
+def test_the_shipped_format_1_checkpoint_still_loads():
+    _, meta = checkpoint.read_numpy(default_checkpoint('fetch_reach'))
+    assert 'format' not in meta  # written before provenance existed
+    actor = load_actor(default_checkpoint('fetch_reach'), SPEC)
+    assert actor.obs_dim == SPEC.obs_dim
+
+
+def _rewrite(src, dst, **changes):
+    tensors, meta = checkpoint.read_numpy(src)
+    meta.update(changes)
+    save_file(tensors, str(dst), metadata={k: json.dumps(v) for k, v in meta.items()})
+
+
+def test_a_newer_format_is_refused_saying_to_upgrade(tmp_path):
+    _save_actor(tmp_path / 'a.safetensors')
+    _rewrite(tmp_path / 'a.safetensors', tmp_path / 'b.safetensors', format=99)
+    with pytest.raises(checkpoint.CheckpointError, match='format 99.*upgrade dnce_ros'):
+        load_actor(tmp_path / 'b.safetensors', SPEC)
+
+
+def test_another_layout_is_refused_naming_the_field_that_differs(tmp_path):
+    _save_actor(tmp_path / 'a.safetensors')
+    layout = checkpoint.layout_of(SPEC)
+    layout['state_labels'] = ['x'] * len(layout['state_labels'])
+    layout['hash'] = 'other'
+    _rewrite(tmp_path / 'a.safetensors', tmp_path / 'b.safetensors', layout=layout)
+    with pytest.raises(checkpoint.CheckpointError,
+                       match='another fetch_reach layout: state_labels differ.*dnce train'):
+        load_actor(tmp_path / 'b.safetensors', SPEC)
+
+
+def test_another_task_is_refused_by_name_with_the_command_that_trains_one(tmp_path):
+    _save_actor(tmp_path / 'push.safetensors', task='fetch_push')
+    with pytest.raises(checkpoint.CheckpointError,
+                       match="trained on task 'fetch_push'.*dnce train --task fetch_reach"):
+        load_actor(tmp_path / 'push.safetensors', SPEC)

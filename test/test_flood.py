@@ -1,0 +1,59 @@
+"""
+Goal floods: answers keep coming, the log stays bounded, memory does not run away.
+
+``ProblemLog`` is tested alone (its kinds, counts and bounds); the short flood is a seeded,
+seconds-long run of ``dnce bench flood`` that asserts behaviour only (no timing).
+"""
+import pytest
+
+from dnce_ros.bench.flood import run_flood_bench
+from sim_bridge.problem_log import ProblemLog, problem_kind
+
+
+class Clock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_problem_kinds_squash_the_numbers_and_names_but_keep_the_problems_apart():
+    a = problem_kind('goal rejected: goal position [1.2, nan, 0.5] is not finite')
+    assert a == problem_kind('goal rejected: goal position [inf, 3, -2e-05] is not finite')
+    frame = problem_kind("goal rejected: goal frame is 'map_12', expected 'world'")
+    assert frame == problem_kind("goal rejected: goal frame is '', expected 'world'")
+    assert len({a, frame, problem_kind('observation has 7 values, expected 10')}) == 3
+
+
+def test_each_kind_is_logged_at_most_once_a_second_with_the_count_of_the_rest():
+    lines, clock = [], Clock()
+    log = ProblemLog(lines.append, period=1.0, clock=clock)
+    for i in range(1000):
+        clock.now = i * 0.001  # 1000 reports in one second
+        log(f'goal rejected: goal position [{i}, nan, 0] is not finite')
+        log(f"goal rejected: goal frame is 'map_{i}', expected 'world'")
+    assert len(lines) == 2 and log.count == 2000 and log.suppressed == 1998
+    clock.now = 1.5
+    log('goal rejected: goal position [7, nan, 0] is not finite')
+    assert lines[-1].endswith('(999 more like this since the last report)')
+
+
+def test_the_kinds_remembered_are_bounded():
+    lines, clock = [], Clock()
+    log = ProblemLog(lines.append, max_kinds=8, clock=clock)
+    for i in range(100):
+        log(f'problem number {chr(65 + i % 26) * (i + 1)}')  # a new kind every time
+    assert len(log.last) == 8 and len(lines) == 100
+
+
+@pytest.mark.dds
+def test_observations_are_still_answered_and_both_nodes_work_through_a_goal_flood(tmp_path):
+    seconds = 6.0
+    f = run_flood_bench(seconds=seconds, rate=1000.0, log_dir=tmp_path)
+    assert f['answers_flooded'] > 0 and f['answers_quiet'] > 0
+    assert f['goals_sent'] > 1000
+    assert f['answers_after'] == 20 and f['sim_steps_after'] >= 1, f
+    # Bounded log: a handful of kinds, each at most once a second (not one line per goal).
+    for name, lines in f['log_lines_during_flood'].items():
+        assert lines <= 12 * (seconds + 2), (name, lines, f['logs'])

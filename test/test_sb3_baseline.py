@@ -1,0 +1,50 @@
+"""SB3 SAC + HER through the task registry: the same relabelling, success rule and evaluation."""
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from dnce_ros.cli.main import main as dnce_main
+from sim_bridge import tasks
+from training.sb3_her import HerGoalEnv, train_sac_her
+
+
+def test_the_goal_env_relabels_as_the_replay_does():
+    env = HerGoalEnv('fetch_push')
+    obs, _ = env.task.reset(seed=0)
+    d = env.as_dict(obs)
+    spec = tasks.get_spec('fetch_push')
+    assert np.array_equal(d['observation'], obs[:spec.state_dim])
+    # The block's position fills both goal slots, as in spec.goal_from_state.
+    assert np.allclose(d['achieved_goal'], np.r_[obs[3:6], obs[3:6]])
+    assert np.allclose(d['desired_goal'][3:], env.task.goal_position)
+
+
+def test_the_reward_is_the_success_rule_by_hand():
+    env = HerGoalEnv('fetch_reach')
+    goal = np.array([1.0, 1.0, 1.0])
+    achieved = np.array([[1.0, 1.0, 1.049], [1.0, 1.0, 1.05], [1.03, 1.04, 1.0]])
+    # 0.049 < 0.05: reached; 0.05: not (success is strictly closer); 0.05 exactly: not.
+    assert env.compute_reward(achieved, np.broadcast_to(goal, achieved.shape), {}).tolist() \
+        == [0.0, -1.0, -1.0]
+
+
+def test_a_short_run_updates_and_writes_dnce_trains_columns(tmp_path):
+    summary = train_sac_her('fetch_reach', 200, 0, tmp_path, eval_every=100, eval_episodes=1,
+                            threads=1, learning_starts=100, batch_size=16, net_arch=[16, 16])
+    rows = list(csv.DictReader(open(tmp_path / 'progress.csv')))
+    assert [int(r['env_steps']) for r in rows] == [100, 200]
+    assert summary['updates'] >= int(rows[-1]['updates']) > 0
+    assert json.loads((tmp_path / 'summary.json').read_text())['algo'] == 'sb3_sac_her'
+    assert not list(tmp_path.glob('*.zip')) and not list(tmp_path.glob('*.pkl'))
+
+
+@pytest.mark.parametrize('argv, message', [
+    (['--task', 'nope'], "unknown task 'nope'"),
+    (['--seeds', '1', '1'], 'duplicates'),
+    (['--task', 'toy_trap'], 'continuous actions'),
+])
+def test_bad_input_is_refused(argv, message, capsys, tmp_path):
+    assert dnce_main(['baseline', 'sb3_sac_her', '--out', str(tmp_path), *argv]) == 2
+    assert message in capsys.readouterr().err

@@ -1,0 +1,218 @@
+"""
+Calibration of a distributional critic's time-to-goal predictions (paper Figs. 5 and 13).
+
+Numpy in, plain Python / numpy out, and no torch at import, so that the reach forecast (a
+ROS node's helper) and the experiments share one implementation.
+
+Bins are 0-based as in ``training.quantities``: bin ``k < h-1`` means "reached exactly
+``k+1`` steps later" and the last bin ``h-1`` is the catch-all "``h`` or more steps later".
+"""
+from __future__ import annotations
+
+import math
+import pathlib
+
+import numpy as np
+
+__all__ = ['eq6_distribution', 'reliability', 'offset_ece', 'plot_reliability',
+           'geometric_prior']
+
+
+def geometric_prior(bins: int, gamma: float) -> np.ndarray:
+    """
+    P(H = k) under H ~ Geom(gamma) on {1, 2, ...}, the catch-all holding P(H >= h).
+
+    These are Eq. 12's weights: (1-gamma) gamma^(k-1) for k < h and gamma^(h-1) for the
+    catch-all (Eq. 10-11); they sum to one.
+    """
+    if int(bins) != bins or bins < 2:
+        raise ValueError(f'bins must be an integer >= 2 (the last is the catch-all), got {bins}')
+    _check_gamma(gamma)
+    prior = (1.0 - gamma) * gamma ** np.arange(int(bins), dtype=np.float64)
+    prior[-1] = gamma ** (int(bins) - 1)
+    return prior
+
+
+def _check_gamma(gamma):
+    if not isinstance(gamma, (int, float, np.floating)) or not 0.0 < float(gamma) < 1.0:
+        raise ValueError(f'gamma must be a number in (0, 1), got {gamma!r}')
+
+
+def eq6_distribution(ratios, gamma: float) -> np.ndarray:
+    """
+    Eq. 6: P(H = k | s, a, g) = w_k P(k) / sum_k' w_k' P(k'), per row.
+
+    ``ratios`` is (N, h) (or any leading shape, bins last): the critic's per-bin density
+    ratios w = C / (1 - C) = exp(logit), the last bin the catch-all. The prior P(k) is the
+    paper's geometric one (``geometric_prior``). Rows sum to one. A row whose ratios are all
+    zero carries no information about the offset and is refused, as are negative or
+    non-finite ratios.
+    """
+    w = np.asarray(ratios, dtype=np.float64)
+    if w.ndim < 1 or w.shape[-1] < 2:
+        raise ValueError(f'ratios must have shape (N, h) with h >= 2 bins, got {w.shape}')
+    if not np.all(np.isfinite(w)):
+        raise ValueError('ratios must be finite (pass exp(logit) of finite logits; for very '
+                         'large logits normalise in log space first)')
+    if np.any(w < 0):
+        raise ValueError('ratios must be >= 0 (they are density ratios C / (1 - C))')
+    weighted = w * geometric_prior(w.shape[-1], gamma)
+    total = weighted.sum(-1, keepdims=True)
+    if np.any(total <= 0):
+        rows = np.argwhere(total[..., 0] <= 0)[:5].tolist()
+        raise ValueError(f'ratios of rows {rows} are all zero: Eq. 6 is undefined there')
+    return weighted / total
+
+
+def _bin_index(values: np.ndarray, bins: int) -> np.ndarray:
+    # Equal-width bins [i/b, (i+1)/b); a probability of exactly 1 goes in the last one.
+    return np.minimum((values * bins).astype(np.int64), bins - 1)
+
+
+def reliability(predicted, observed, bins: int = 10) -> dict:
+    """
+    Reliability diagram data and expected calibration error of probabilities ``predicted``.
+
+    ``observed`` holds the outcomes (0/1 or bools), one per prediction. Predictions fall in
+    ``bins`` equal-width probability bins over [0, 1]; per bin the mean prediction
+    (``bin_confidence``) is set against the frequency of the outcome (``bin_frequency``);
+    empty bins get NaN and count 0. ``ece`` = sum over bins of count / N * |confidence -
+    frequency|.
+    """
+    p = np.asarray(predicted, dtype=np.float64).ravel()
+    y = np.asarray(observed).ravel()
+    if int(bins) != bins or bins < 1:
+        raise ValueError(f'bins must be a positive integer, got {bins!r}')
+    bins = int(bins)
+    if p.size == 0:
+        raise ValueError('reliability needs at least one prediction')
+    if p.shape != y.shape:
+        raise ValueError(f'predicted has {p.size} values but observed has {y.size}')
+    if not np.all(np.isfinite(p)) or np.any((p < 0) | (p > 1)):
+        raise ValueError('predicted must be probabilities in [0, 1]')
+    if y.dtype != bool:
+        y = y.astype(np.float64)
+        if not np.all((y == 0) | (y == 1)):
+            raise ValueError('observed must hold 0/1 outcomes (or bools)')
+    y = y.astype(np.float64)
+    index = _bin_index(p, bins)
+    count = np.bincount(index, minlength=bins).astype(np.int64)
+    sum_p = np.bincount(index, weights=p, minlength=bins)
+    sum_y = np.bincount(index, weights=y, minlength=bins)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        confidence = np.where(count > 0, sum_p / np.maximum(count, 1), np.nan)
+        frequency = np.where(count > 0, sum_y / np.maximum(count, 1), np.nan)
+    gaps = np.where(count > 0, np.abs(confidence - frequency), 0.0)
+    ece = float((count * gaps).sum() / count.sum())
+    return {'ece': ece,
+            'bin_edges': np.linspace(0.0, 1.0, bins + 1),
+            'bin_confidence': confidence,
+            'bin_frequency': frequency,
+            'bin_count': count}
+
+
+def offset_ece(distributions, true_offsets, bins: int = 10) -> dict:
+    """
+    Calibration of predicted offset distributions against the offsets that happened.
+
+    ``distributions`` is (N, h): per row P(H = k+1) for bins k < h-1 and the catch-all
+    P(H >= h) last (e.g. ``eq6_distribution``). ``true_offsets`` (N,) are the observed
+    offsets in steps (integers >= 1; anything >= h, including ``inf`` for a goal never
+    reached, is the catch-all). For each k = 1 .. h-1 the predicted P(H <= k) is set against
+    the observed frequency of (offset <= k) over ``bins`` equal-width probability bins; the
+    ECE is the mean over k of the per-k ECE.
+
+    Returns ``ece``, ``per_k`` (k, ECE per k), ``per_k_reliability`` (the ``reliability``
+    dict per k), ``pooled`` (``reliability`` over all (row, k) pairs, for one diagram),
+    ``confusion`` ((h, h) counts: row = true bin, column = argmax of the prediction) and
+    ``count`` (N).
+    """
+    dist = np.asarray(distributions, dtype=np.float64)
+    if dist.ndim != 2 or dist.shape[1] < 2:
+        raise ValueError(f'distributions must have shape (N, h) with h >= 2, got {dist.shape}')
+    n, h = dist.shape
+    if n == 0:
+        raise ValueError('offset_ece needs at least one row')
+    if not np.all(np.isfinite(dist)) or np.any(dist < 0):
+        raise ValueError('distributions must be finite and >= 0')
+    if not np.allclose(dist.sum(1), 1.0, atol=1e-4):
+        bad = np.argwhere(~np.isclose(dist.sum(1), 1.0, atol=1e-4)).ravel()[:5].tolist()
+        raise ValueError(f'rows {bad} of distributions do not sum to 1 (normalise with Eq. 6)')
+    offsets = np.asarray(true_offsets, dtype=np.float64).ravel()
+    if offsets.shape != (n,):
+        raise ValueError(f'true_offsets has {offsets.size} values for {n} distributions')
+    if np.any(np.isnan(offsets)) or np.any(offsets < 1):
+        raise ValueError('true_offsets must be offsets in steps >= 1 (inf for never reached)')
+    finite = np.isfinite(offsets)
+    if np.any(offsets[finite] != np.round(offsets[finite])):
+        raise ValueError('true_offsets must be whole numbers of steps')
+    true_bins = (np.minimum(offsets, h) - 1).astype(np.int64)
+    cumulative = np.clip(np.cumsum(dist, axis=1), 0.0, 1.0)
+    per_k, per_k_rel, all_p, all_y = [], [], [], []
+    for k in range(1, h):
+        predicted, observed = cumulative[:, k - 1], offsets <= k
+        result = reliability(predicted, observed, bins)
+        per_k.append((k, result['ece']))
+        per_k_rel.append(result)
+        all_p.append(predicted)
+        all_y.append(observed)
+    confusion = np.zeros((h, h), dtype=np.int64)
+    np.add.at(confusion, (true_bins, dist.argmax(1)), 1)
+    return {'ece': float(np.mean([e for _, e in per_k])),
+            'per_k': per_k,
+            'per_k_reliability': per_k_rel,
+            'pooled': reliability(np.concatenate(all_p), np.concatenate(all_y), bins),
+            'confusion': confusion,
+            'count': int(n)}
+
+
+def plot_reliability(result: dict, path, title: str = '') -> None:
+    """
+    Write a reliability diagram (PNG) of ``reliability`` or ``offset_ece`` output to ``path``.
+
+    For ``offset_ece`` output the pooled (row, k) pairs are drawn, with the mean per-k ECE in
+    the legend, beside the confusion matrix.
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    if 'pooled' in result:
+        rel, ece, confusion = result['pooled'], result['ece'], result.get('confusion')
+    elif 'bin_confidence' in result:
+        rel, ece, confusion = result, result['ece'], None
+    else:
+        raise ValueError('plot_reliability needs the dict of reliability() or offset_ece()')
+    columns = 2 if confusion is not None else 1
+    fig, axes = plt.subplots(1, columns, figsize=(5 * columns, 4.5), squeeze=False)
+    ax = axes[0, 0]
+    edges = np.asarray(rel['bin_edges'])
+    centres = (edges[:-1] + edges[1:]) / 2
+    frequency = np.nan_to_num(np.asarray(rel['bin_frequency'], dtype=float))
+    ax.bar(centres, frequency, width=np.diff(edges), edgecolor='k', alpha=0.7,
+           label=f'observed (ECE {ece:.3f})')
+    confidence = np.asarray(rel['bin_confidence'], dtype=float)
+    shown = np.isfinite(confidence)
+    ax.plot(confidence[shown], frequency[shown], 'o', color='C3', label='mean prediction')
+    ax.plot([0, 1], [0, 1], '--', color='gray', label='perfect calibration')
+    ax.set_xlabel('predicted probability')
+    ax.set_ylabel('observed frequency')
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(loc='upper left', fontsize=8)
+    ax.set_title(title or 'reliability')
+    if confusion is not None:
+        ax = axes[0, 1]
+        confusion = np.asarray(confusion, dtype=float)
+        rows = confusion.sum(1, keepdims=True)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            shares = np.where(rows > 0, confusion / np.maximum(rows, 1), math.nan)
+        image = ax.imshow(shares, origin='lower', cmap='viridis', vmin=0, vmax=1)
+        ax.set_xlabel('predicted bin (argmax of Eq. 6), last = catch-all')
+        ax.set_ylabel('true offset bin')
+        ax.set_title('confusion (row-normalised)')
+        fig.colorbar(image, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(str(path), dpi=100)
+    plt.close(fig)
