@@ -30,8 +30,7 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock as RosClock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
@@ -43,6 +42,7 @@ from std_srvs.srv import Trigger
 
 from sim_bridge import health, wire
 from sim_bridge.executor import spin
+from sim_bridge.parameters import describe
 from sim_bridge.problem_log import ProblemLog
 from sim_bridge.session import HeldAction, SimSession
 from sim_bridge.tasks import get_spec, RenderingUnavailable
@@ -51,42 +51,33 @@ from sim_bridge.tasks import get_spec, RenderingUnavailable
 ACTION_WAIT_WARN_S = 1.0
 
 
-def _describe(text: str, read_only: bool = True, low=None, high=None) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=text, read_only=read_only)
-    if isinstance(low, float):
-        d.floating_point_range = [FloatingPointRange(from_value=low, to_value=high, step=0.0)]
-    elif isinstance(low, int):
-        d.integer_range = [IntegerRange(from_value=low, to_value=high, step=1)]
-    return d
-
-
 class SimBridgeNode(Node):
     def __init__(self):
         super().__init__('sim_bridge')
         p = self.declare_parameter
-        task = p('task', 'fetch_reach', _describe('Task name from sim_bridge.tasks.TASKS.')).value
-        self.mode = p('mode', 'lockstep', _describe(
+        task = p('task', 'fetch_reach', describe('Task name from sim_bridge.tasks.TASKS.')).value
+        self.mode = p('mode', 'lockstep', describe(
             "'lockstep': one step per matching action; 'realtime': fixed rate, last action "
             'held (at most action_timeout).')).value
-        rate = p('rate', 0.0, _describe('Real-time step rate in Hz; 0 = 1 / control_dt of the '
-                                        'task.', low=0.0, high=1000.0)).value
-        seed = p('seed', 0, _describe('Seed of the first reset; reset n uses seed + n.',
-                                      low=0, high=2**31 - 1)).value
-        max_steps = p('max_episode_steps', 0, _describe(
+        rate = p('rate', 0.0, describe('Real-time step rate in Hz; 0 = 1 / control_dt of the '
+                                       'task.', low=0.0, high=1000.0)).value
+        seed = p('seed', 0, describe('Seed of the first reset; reset n uses seed + n.',
+                                     low=0, high=2**31 - 1)).value
+        max_steps = p('max_episode_steps', 0, describe(
             'Time limit in steps; 0 = the task episode length.', low=0, high=10**7)).value
-        end_on_success = p('end_on_success', True, _describe(
+        end_on_success = p('end_on_success', True, describe(
             'End the episode as soon as the goal is reached.')).value
-        auto_reset = p('auto_reset', False, _describe(
+        auto_reset = p('auto_reset', False, describe(
             'Reset after each episode (training); otherwise hold until a goal or reset.')).value
-        sample_goals = p('sample_goals', False, _describe(
+        sample_goals = p('sample_goals', False, describe(
             'Sample a goal at every reset and publish it on goal.')).value
-        self.resend_period = p('resend_period', 0.2, _describe(
+        self.resend_period = p('resend_period', 0.2, describe(
             'Lockstep: seconds before an unanswered observation is sent again (runtime).',
             read_only=False, low=0.01, high=60.0)).value
-        action_timeout = p('action_timeout', 0.5, _describe(
+        action_timeout = p('action_timeout', 0.5, describe(
             'Realtime: an action older than this many seconds is replaced by zero motion '
             '(0 = hold forever; runtime).', read_only=False, low=0.0, high=60.0)).value
-        record = p('record', '', _describe(
+        record = p('record', '', describe(
             'Write the run to this GIF (offscreen render, the goal drawn in), rewritten after '
             'every episode; empty = no recording.')).value
         if self.mode not in ('lockstep', 'realtime'):

@@ -36,8 +36,7 @@ import time
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, TwistStamped
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
@@ -49,6 +48,7 @@ from std_srvs.srv import Trigger
 
 from sim_bridge import health, wire
 from sim_bridge.executor import ControlPath, spin
+from sim_bridge.parameters import describe
 from sim_bridge.problem_log import ProblemLog
 from sim_bridge.tasks import get_spec
 from dnce_ros.control.actor_updates import ActionOutlet, ActorUpdates
@@ -65,52 +65,43 @@ class StartupError(Exception):
     """A configuration problem that must stop the node before it runs."""
 
 
-def _describe(text: str, read_only: bool = True, low=None, high=None) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=text, read_only=read_only)
-    if isinstance(low, float):
-        d.floating_point_range = [FloatingPointRange(from_value=low, to_value=high, step=0.0)]
-    elif isinstance(low, int):
-        d.integer_range = [IntegerRange(from_value=low, to_value=high, step=1)]
-    return d
-
-
 class PolicyNode(LifecycleNode):
     def __init__(self):
         super().__init__('policy_node')
         p = self.declare_parameter
-        p('task', 'fetch_reach', _describe('Task name from sim_bridge.tasks.TASKS; fixes the '
-                                           'observation layout and the goal space.'))
-        p('checkpoint', '', _describe(
+        p('task', 'fetch_reach', describe('Task name from sim_bridge.tasks.TASKS; fixes the '
+                                          'observation layout and the goal space.'))
+        p('checkpoint', '', describe(
             'Path to a safetensors checkpoint written by `dnce train`; empty = the checkpoint '
             'shipped for the task. Set while active: loaded and swapped in (runtime).',
             read_only=False))
-        p('device', 'cpu', _describe("Inference device: 'cpu' (numpy, lowest latency), "
-                                     "'cuda' or 'auto'."))
-        p('deterministic', True, _describe(
+        p('device', 'cpu', describe("Inference device: 'cpu' (numpy, lowest latency), "
+                                    "'cuda' or 'auto'."))
+        p('deterministic', True, describe(
             'Act with the policy mode (true) or sample from the stochastic actor (false) '
             '(runtime).', read_only=False))
-        p('training', False, _describe(
+        p('training', False, describe(
             'Training with a learner: sample from the stochastic actor (overrides '
             'deterministic) and pause while the learner publishes false on collect.'))
-        p('seed', 0, _describe('Seed of the exploration noise.', low=0, high=2**31 - 1))
-        p('autostart', True, _describe(
+        p('seed', 0, describe('Seed of the exploration noise.', low=0, high=2**31 - 1))
+        p('autostart', True, describe(
             'Configure and activate at start (a failed configure exits 2); false: wait for '
             'lifecycle transitions.'))
-        p('observation_source', 'observation', _describe(
+        p('observation_source', 'observation', describe(
             "'observation' (sim_bridge's state vector) or 'standard_topics' (built from "
             'ee_pose and joint_states; fetch_reach).'))
-        p('goal_timeout_steps', 0, _describe(
+        p('goal_timeout_steps', 0, describe(
             'States after which an unreached goal is timed_out; 0 = the task episode length '
             '(runtime).', read_only=False, low=0, high=10**7))
-        p('max_speed', 1.0, _describe('cmd_twist speed limit in m/s (runtime).',
-                                      read_only=False, low=0.0, high=10.0))
-        p('workspace_min', Parameter.Type.DOUBLE_ARRAY, _describe(
+        p('max_speed', 1.0, describe('cmd_twist speed limit in m/s (runtime).',
+                                     read_only=False, low=0.0, high=10.0))
+        p('workspace_min', Parameter.Type.DOUBLE_ARRAY, describe(
             'cmd_twist workspace box, lower corner x y z in world (m); unset = the goal space '
             'minus 5 cm (runtime).', read_only=False))
-        p('workspace_max', Parameter.Type.DOUBLE_ARRAY, _describe(
+        p('workspace_max', Parameter.Type.DOUBLE_ARRAY, describe(
             'Upper corner of the workspace box; unset = the goal space plus 5 cm (runtime).',
             read_only=False))
-        p('stale_timeout', 1.0, _describe(
+        p('stale_timeout', 1.0, describe(
             'Seconds without an observation while a goal is active before /diagnostics '
             'reports WARN (runtime).', read_only=False, low=0.01, high=3600.0))
         reach_forecast.declare_parameters(self)
