@@ -13,13 +13,7 @@ from training.config import TrainConfig
 from training.replay import EpisodeReplay
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Small networks: extra threads only add synchronisation on a busy 2-core machine.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
 def small_config(algo, **overrides):

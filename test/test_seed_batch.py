@@ -19,12 +19,7 @@ SPEC = get_spec('fetch_reach')
 SEEDS = [0, 1, 2]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
 def _config(algo='dnce', seed=0, **overrides):

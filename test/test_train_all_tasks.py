@@ -12,7 +12,6 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
 from dnce_ros.cli.main import main as dnce_main
 from dnce_ros.control.policy import GoalReachingPolicy, load_actor
@@ -23,12 +22,7 @@ IMAGE_TASKS = [t for t in tasks.TASKS if tasks.get_spec(t).is_image]
 TINY = 'hidden: [32, 32]\nrepr_dim: 16\nbins: 5\nreplay_capacity: 2000\n'
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
 def _train(tmp_path, task, steps, min_replay, batch_size):
