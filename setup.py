@@ -8,7 +8,8 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(include=['dnce_ros', 'dnce_ros.*', 'sim_bridge', 'training']),
-    package_data={'dnce_ros': ['checkpoints/*.safetensors', 'checkpoints/*.json']},
+    package_data={'dnce_ros': ['checkpoints/*.safetensors', 'checkpoints/*.json'],
+                  'sim_bridge': ['fastdds_profile.xml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),

@@ -9,6 +9,7 @@
     autostart: true          # configure + activate at start; false: wait for lifecycle calls
     observation_source: observation   # observation | standard_topics (ee_pose + joint_states)
     goal_timeout_steps: 0    # states before an unreached goal times out; 0 = episode length
+    final_approach_radius: 0.05   # m: last leg straight onto the goal (end-effector goals); 0 = off (runtime)
     max_speed: 1.0           # cmd_twist speed limit, m/s (runtime)
     stale_timeout: 1.0       # s without observations during a goal -> /diagnostics WARN
     forecast_every: 1        # reach_forecast every N steps (and at each new goal); 0 = off

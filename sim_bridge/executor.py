@@ -1,8 +1,45 @@
-"""How every node of the package is spun."""
+"""How every node of the package is spun, and stopped."""
+import signal
 import threading
+import time
 
+import rclpy
 import rclpy.executors
 import rclpy.parameter
+from rclpy.duration import Duration
+from rclpy.signals import SignalHandlerOptions
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def init_for_clean_stop(args=None) -> None:
+    """
+    ``rclpy.init`` for a node that flushes before it goes.
+
+    rclpy's own SIGINT/SIGTERM handlers shut the middleware down at once, so whatever a
+    reliable reader had not yet acknowledged (a recorder running behind on a loaded machine)
+    is lost with the process. Here both signals raise KeyboardInterrupt in the main thread
+    instead, the spin returns, and the node can ``flush`` while the middleware is still up.
+    """
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
+
+
+def flush(nodes, timeout_s: float = 1.0) -> bool:
+    """Wait, at most ``timeout_s`` in all, until every reliable reader has what was sent."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut it short
+    deadline = time.monotonic() + timeout_s
+    done = True
+    for node in nodes:
+        for publisher in list(node.publishers):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            done = publisher.wait_for_all_acked(Duration(seconds=left)) and done
+    return done
 
 
 def spin(node) -> None:

@@ -81,6 +81,11 @@ class GoalTask(gym.Env, abc.ABC):
     def goal_position(self) -> np.ndarray:
         return self._goal_position.copy()
 
+    @property
+    def steps_taken(self) -> int:
+        """Return the number of steps since the last reset (0 right after one)."""
+        return self._steps
+
     def set_goal_position(self, position) -> None:
         self._goal_position = np.asarray(position, dtype=np.float64).reshape(3).copy()
         # The goal half changes only here, so it is built once per goal, not once per step.

@@ -32,6 +32,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock as RosClock, ClockType
+from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -41,7 +42,7 @@ from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
 from sim_bridge import health, wire
-from sim_bridge.executor import spin
+from sim_bridge.executor import flush, init_for_clean_stop, spin
 from sim_bridge.parameters import describe
 from sim_bridge.problem_log import ProblemLog
 from sim_bridge.session import HeldAction, SimSession
@@ -49,6 +50,7 @@ from sim_bridge.tasks import get_spec, RenderingUnavailable
 
 # Lockstep: an episode that has waited this long for an action is reported (WARN).
 ACTION_WAIT_WARN_S = 1.0
+GOAL_ACK_TIMEOUT = Duration(seconds=0.1)
 
 
 class SimBridgeNode(Node):
@@ -122,6 +124,8 @@ class SimBridgeNode(Node):
         self.answered = False
         self.report_bad_action = ProblemLog(lambda text: self.get_logger().error(text))
         self.report_bad_goal = ProblemLog(lambda text: self.get_logger().warning(text))
+        # Every change of stop, each kind at most once a second with the count (a stop flood).
+        self.report_stop = ProblemLog(lambda text: self.get_logger().warning(text))
         self.steps = health.Meter()
         self.actions = health.Meter()
         self.outcomes = {'success': 0, 'time_limit': 0, 'reset': 0}
@@ -215,12 +219,19 @@ class SimBridgeNode(Node):
             self.goal_image_pub.publish(wire.image_message(self.session.goal_image(), stamp))
 
     def after_reset(self) -> None:
-        if self.recorder is not None:
+        # Waiting for a goal, the env holds a placeholder goal of its own: no frame of it;
+        # on_goal captures the same state with the commanded goal.
+        if self.recorder is not None and self.session.running:
             self.recorder.capture()
         if self.session.sample_goals:
             stamp = wire.time_from_seconds(self.session.sim_time)
             self.publish_goal_image()
             self.goal_pub.publish(wire.pose_message(self.session.goal_position, stamp))
+            # The episode's first observation goes out once every reliable goal reader has
+            # the goal: goals and observations come from two writers, and a policy that got
+            # the observation first would answer it for the previous goal. Bounded, so a
+            # stalled reader delays an episode's start by at most this, never the loop.
+            self.goal_pub.wait_for_all_acked(GOAL_ACK_TIMEOUT)
         self.publish_state()
 
     def publish_diagnostics(self) -> None:
@@ -274,8 +285,8 @@ class SimBridgeNode(Node):
     def on_stop(self, msg: Bool) -> None:
         if bool(msg.data) != self.stopped:
             self.stopped = bool(msg.data)
-            self.get_logger().warning('stop: every action is replaced by zero motion'
-                                      if self.stopped else 'stop released')
+            self.report_stop('stop: every action is replaced by zero motion'
+                             if self.stopped else 'stop released')
 
     def on_action(self, msg: JointState) -> None:
         try:
@@ -358,7 +369,8 @@ def startup_failed(name: str, text: str) -> None:
 
 
 def main(args=None):
-    rclpy.init(args=args)
+    wire.bound_message_memory()  # before the middleware starts
+    init_for_clean_stop(args)
     try:
         node = SimBridgeNode()
     except (KeyError, ValueError, RenderingUnavailable, ParameterException) as exc:
@@ -370,6 +382,8 @@ def main(args=None):
     finally:
         if node.recorder is not None:
             node.recorder.close()  # the frames since the last episode end
+        if rclpy.ok(context=node.context):
+            flush([node])  # the last observations and episode_end reach the recorders
         node.destroy_node()
         rclpy.try_shutdown()
 

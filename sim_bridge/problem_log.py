@@ -24,11 +24,15 @@ class ProblemLog:
     a flood of goals that are each out of bounds in their own way is one kind, while a bad
     frame and a NaN stay two. A report after a quiet spell says how many of its kind were not
     logged meanwhile. At most ``max_kinds`` kinds are remembered (the oldest are forgotten),
-    so memory stays bounded whatever arrives.
+    so memory stays bounded whatever arrives. A report longer than ``max_chars`` (a 100 kB
+    path, a 10 000-character frame id) is cut there, with its length said, before its kind is
+    taken, so garbage cannot make each line a new kind nor a line megabytes long.
     """
 
-    def __init__(self, log, period: float = 1.0, max_kinds: int = 256, clock=time.monotonic):
+    def __init__(self, log, period: float = 1.0, max_kinds: int = 256, clock=time.monotonic,
+                 max_chars: int = 500):
         self.log, self.period, self.max_kinds, self.clock = log, period, max_kinds, clock
+        self.max_chars = max_chars
         # kind -> [time of the last line logged, reports not logged since]
         self._kinds: collections.OrderedDict = collections.OrderedDict()
         self.count = 0
@@ -41,6 +45,8 @@ class ProblemLog:
 
     def __call__(self, text: str) -> None:
         self.count += 1
+        if len(text) > self.max_chars:
+            text = f'{text[:self.max_chars]}... [{len(text)} characters]'
         now = self.clock()
         kind = problem_kind(text)
         state = self._kinds.get(kind)

@@ -1,14 +1,21 @@
 """
 Offscreen recordings of a task's run: what ``dnce demo --record FILE.gif`` writes.
 
-Each frame is the MuJoCo scene from a fixed camera with the goal drawn into it as a
-translucent green sphere (success radius) around a solid dot at the goal point, so a reader
-sees where the robot is meant to go. Frames are rendered offscreen (``MUJOCO_GL=egl`` on
-machines without a display) and the GIF is rewritten atomically after every episode, so a
-recording that is cut short (a killed demo) still holds every finished episode.
+One scene class per kind of task draws the frames:
+
+- ``MujocoScene`` (the Fetch and Sawyer tasks and their image variants): the MuJoCo scene from
+  a fixed camera with the goal drawn into it as a translucent green sphere (success radius)
+  around a solid dot at the goal point, so a reader sees where the robot is meant to go,
+  rendered offscreen (``MUJOCO_GL=egl`` on machines without a display);
+- ``sim_bridge.topdown.MazeScene`` (maze2d_stochastic) and ``GraphScene`` (toy_trap,
+  toy_chain): top-down 2-D drawings made with PIL.
+
+The GIF is rewritten atomically after every episode, so a recording that is cut short (a
+killed demo) still holds every finished episode.
 """
 from __future__ import annotations
 
+import importlib
 import os
 from pathlib import Path
 
@@ -21,6 +28,12 @@ CAMERAS = {
     'fetch_push': ((1.3, 0.75, 0.45), 1.2, 90.0, -35.0),
     'sawyer_push': ((0.0, 0.7, 0.1), 1.1, -60.0, -30.0),
     'sawyer_bin': ((0.05, 0.7, 0.1), 1.1, -60.0, -30.0),
+}
+# Tasks without a MuJoCo scene: the sim_bridge.topdown class that draws them.
+TOPDOWN = {
+    'maze2d_stochastic': 'MazeScene',
+    'toy_trap': 'GraphScene',
+    'toy_chain': 'GraphScene',
 }
 
 
@@ -47,32 +60,36 @@ def vector_task_name(spec) -> str:
 
 
 def check_recordable(spec) -> None:
-    if vector_task_name(spec) not in CAMERAS:
+    if vector_task_name(spec) not in CAMERAS and vector_task_name(spec) not in TOPDOWN:
         raise RecordingUnavailable(
-            f'{spec.name} has no MuJoCo scene to record; recordable tasks: '
-            f'{", ".join(CAMERAS)} and their image variants')
+            f'{spec.name} has no renderer to record it with; recordable tasks: '
+            f'{", ".join(CAMERAS)} (and their image variants), {", ".join(TOPDOWN)}')
 
 
-class GifRecorder:
-    """Render ``env`` after every step and keep the frames; ``flush`` writes the GIF."""
+def scene_class(spec):
+    """Return the class that draws ``spec``'s frames (RecordingUnavailable for none)."""
+    check_recordable(spec)
+    name = vector_task_name(spec)
+    if name in CAMERAS:
+        return MujocoScene
+    return getattr(importlib.import_module('sim_bridge.topdown'), TOPDOWN[name])
 
-    def __init__(self, env, path: str | Path, size=(240, 320), max_frames: int = 600,
-                 frame_s: float | None = None):
+
+class MujocoScene:
+    """The task's MuJoCo scene from a fixed free camera, the goal drawn in as a sphere."""
+
+    @classmethod
+    def preferred_size(cls, spec) -> tuple[int, int]:
+        return (240, 320)
+
+    def __init__(self, env, spec, size):
         from sim_bridge.images import FrameRenderer
-        spec = env.spec_
-        check_recordable(spec)
-        self.path = check_record_path(path)
-        self.env = getattr(env, 'task', env)  # an image task renders its state task's scene
-        self.spec = spec
-        self.max_frames = max_frames
-        # GIF delays are whole centiseconds; real-time playback, but never below 20 ms.
-        self.frame_ms = max(20, int(round(1000 * (frame_s or spec.control_dt) / 10)) * 10)
-        self.frames: list[np.ndarray] = []
-        self.dropped = 0
-        self.renderer = FrameRenderer(spec.name, self.env.model, (*size, 3),
+        self.env, self.spec = env, spec
+        self.frame_s = spec.control_dt  # real time
+        self.renderer = FrameRenderer(spec.name, env.model, (*size, 3),
                                       *CAMERAS[vector_task_name(spec)])
 
-    def _draw_goal(self) -> None:
+    def draw_goal(self) -> None:
         import mujoco
         scene = self.renderer._renderer.scene
         goal = np.asarray(self.env.goal_position, dtype=np.float64)
@@ -85,15 +102,39 @@ class GifRecorder:
                                 np.array(rgba, dtype=np.float32))
             scene.ngeom += 1
 
+    def render(self) -> np.ndarray:
+        r = self.renderer
+        r._renderer.update_scene(self.env.data, camera=r.camera, scene_option=r.option)
+        self.draw_goal()
+        return r._renderer.render().copy()
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+class GifRecorder:
+    """Render ``env`` after every step and keep the frames; ``flush`` writes the GIF."""
+
+    def __init__(self, env, path: str | Path, size: tuple[int, int] | None = None,
+                 max_frames: int = 600, frame_s: float | None = None):
+        spec = env.spec_
+        cls = scene_class(spec)
+        self.path = check_record_path(path)
+        self.env = getattr(env, 'task', env)  # an image task renders its state task's scene
+        self.spec = spec
+        self.max_frames = max_frames
+        self.frames: list[np.ndarray] = []
+        self.dropped = 0
+        self.scene = cls(self.env, spec, size or cls.preferred_size(spec))
+        # GIF delays are whole centiseconds; the scene's pace, but never below 20 ms.
+        self.frame_ms = max(20, int(round(1000 * (frame_s or self.scene.frame_s) / 10)) * 10)
+
     def capture(self) -> None:
         """Render the current state with the goal drawn in (call after each step)."""
         if len(self.frames) >= self.max_frames:
             self.dropped += 1
             return
-        r = self.renderer
-        r._renderer.update_scene(self.env.data, camera=r.camera, scene_option=r.option)
-        self._draw_goal()
-        self.frames.append(r._renderer.render().copy())
+        self.frames.append(self.scene.render())
 
     def flush(self) -> None:
         """Write every frame so far to the GIF (atomically: a reader never sees half a file)."""
@@ -112,4 +153,4 @@ class GifRecorder:
 
     def close(self) -> None:
         self.flush()
-        self.renderer.close()
+        self.scene.close()

@@ -149,6 +149,38 @@ class TaskSpec:
             goal[..., idx] += self._offset(state.dtype)[idx]
         return goal
 
+    def goal_point_of(self, goal: np.ndarray) -> np.ndarray:
+        """
+        World position (..., position_dims) that goal halves (..., state_dim) command.
+
+        The inverse of ``goal_from_position``: the last position slot, less the goal offset;
+        for discrete tasks the node of the one-hot goal. Applied to ``goal_from_state(s)`` it
+        is the goal point's position in state s, so ``goal_reached`` compares goal halves
+        exactly as ``GoalTask.is_success`` compares the goal point with the commanded goal.
+        """
+        if self.is_image:
+            raise ValueError(f'{self.name}: an image goal holds no position; use the success '
+                             f'rule of {self.vector_task} on its state vectors')
+        goal = np.asarray(goal)
+        n = self.position_dims
+        if self.goal_nodes:
+            return np.asarray(self.goal_nodes, dtype=np.float64)[:, :n][np.argmax(goal, -1)]
+        start = self.goal_position_slots[-1]
+        point = goal[..., start:start + n]
+        if self.goal_offset:
+            point = point - self._offset(goal.dtype)[start:start + n]
+        return point
+
+    def goal_reached(self, achieved_goal: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """
+        Apply the task's success rule to goal halves, vectorised: ``GoalTask.is_success``.
+
+        ``achieved_goal`` is ``goal_from_state(s)``, ``goal`` a commanded or relabelled goal
+        half; True where their goal points lie closer than ``success_threshold``.
+        """
+        gap = self.goal_point_of(achieved_goal) - self.goal_point_of(goal)
+        return np.linalg.norm(gap, axis=-1) < self.success_threshold
+
     def nearest_node(self, position) -> int:
         """Index of the discrete state whose node is nearest to a position."""
         n = self.position_dims

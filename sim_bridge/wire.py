@@ -22,14 +22,19 @@ Wire formats (standard types only, so pip users need no message build):
 from __future__ import annotations
 
 import array
+import collections
+import ctypes
 import math
+import os
 import time
+from pathlib import Path
 
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Image, JointState
 
 WORLD_FRAME = 'world'
@@ -101,6 +106,52 @@ LEARNER_TOPICS = {
 LEARNER_REQUIRED = ('observation', 'action', 'episode_end')
 
 
+# How the middleware keeps samples (``bound_message_memory``): the file, and the bound below
+# which glibc's malloc may keep freed memory in the heap instead of returning it.
+FASTDDS_PROFILE = Path(__file__).resolve().parent / 'fastdds_profile.xml'
+MMAP_THRESHOLD = 4 * 2**20
+_USER_MIDDLEWARE_SETTINGS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE',
+                             'RMW_FASTRTPS_USE_QOS_FROM_XML', 'RMW_FASTRTPS_PUBLICATION_MODE')
+
+
+def bound_message_memory(environ=None) -> list[str]:
+    """
+    Keep a node's memory bounded whatever sizes of message reach it; call before rclpy.init.
+
+    A subscribed topic is open to anyone, and a message may hold megabytes (a JointState of
+    10^6 values, an 8 MB image). rmw_fastrtps keeps every payload buffer of a reader's or
+    writer's history at the largest size it has held, so such messages raise a node's memory
+    for good, and messages of growing sizes raise it round after round (measured: 66 -> 268 MB
+    in 900 messages of up to 10^6 values). Two settings bound it:
+
+    - Fast DDS endpoint histories that allocate a payload per sample and free it once taken
+      (``fastdds_profile.xml``, which otherwise restates rmw's own defaults). Applied only
+      when the user has set none of ``_USER_MIDDLEWARE_SETTINGS`` (their XML, or a publication
+      mode, wins) and the RMW is Fast DDS;
+    - glibc's mmap threshold fixed at ``MMAP_THRESHOLD``, so a freed multi-megabyte message
+      goes back to the system instead of staying in the heap (glibc otherwise raises the
+      threshold to the largest block freed).
+
+    Returns what was done (for the log); the same 900 messages then leave the reader at its
+    starting size.
+    """
+    environ = os.environ if environ is None else environ
+    done = []
+    rmw = environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    if (rmw == 'rmw_fastrtps_cpp' and FASTDDS_PROFILE.exists()
+            and not any(environ.get(k) for k in _USER_MIDDLEWARE_SETTINGS)):
+        environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(FASTDDS_PROFILE)
+        environ['RMW_FASTRTPS_USE_QOS_FROM_XML'] = '1'
+        done.append(f'Fast DDS profile {FASTDDS_PROFILE.name} (payloads freed once taken)')
+    try:
+        libc = ctypes.CDLL(None)
+        if hasattr(libc, 'mallopt') and libc.mallopt(-3, MMAP_THRESHOLD) == 1:  # M_MMAP_THRESHOLD
+            done.append(f'malloc mmap threshold {MMAP_THRESHOLD >> 20} MiB')
+    except OSError:
+        pass  # not glibc
+    return done
+
+
 class AnyQosSubscription:
     """
     One topic taken from publishers of any QoS, each message delivered once.
@@ -108,35 +159,56 @@ class AnyQosSubscription:
     No single reader does both: a best-effort volatile reader matches every writer, a
     reliable transient-local one is the only kind that gets a latched writer's last sample
     when it joins late. Both are created; a reliable transient-local writer reaches both, so
-    a message equal in every field to one that arrived on the other reader within ``window``
-    seconds is dropped as that copy. Repeats on the same reader are real repeats and are delivered.
+    a message that arrived on the other reader within ``window`` seconds with the same bytes
+    is dropped as that copy. Repeats on the same reader are real repeats and are delivered.
+
+    Both readers take the serialized sample (``raw``): a twin copy is the very bytes the
+    writer serialized once, so the bytes are the key, and only the copy delivered is
+    deserialized (comparing ``repr``s of two deserialized copies cost ~0.1 ms a message,
+    a tenth of a core under a flood of 1000 goals/s). Samples that do not deserialize are
+    counted in ``malformed`` and dropped. The keys waiting for their twin are kept in arrival
+    order and dropped once older than ``window`` (at most ``max_pending``), so a flood of
+    goals reaching one reader only costs O(1) per message.
     """
 
     def __init__(self, node, msg_type, topic: str, callback, window: float = 2.0,
-                 depth: int = 1, raw: bool = False):
-        self.callback, self.window = callback, window
+                 depth: int = 1, raw: bool = False, max_pending: int = 4096):
+        self.callback, self.window, self.max_pending = callback, window, max_pending
+        self.msg_type, self.raw = msg_type, raw
         self.duplicates = 0
-        self._pending: dict[bytes, tuple[float, int]] = {}
+        self.malformed = 0
+        self._pending: collections.OrderedDict = collections.OrderedDict()
         latched = _reliable(depth, latched=True)
         self.subscriptions = [
             node.create_subscription(msg_type, topic, lambda m: self._on(m, 0),
-                                     ANY_WRITER_QOS, raw=raw),
+                                     ANY_WRITER_QOS, raw=True),
             node.create_subscription(msg_type, topic, lambda m: self._on(m, 1), latched,
-                                     raw=raw)]
+                                     raw=True)]
 
     def _on(self, msg, reader: int) -> None:
         now = time.monotonic()
-        # Serializing again is no key: CDR padding bytes are not guaranteed to be equal.
+        # A deserialized message (from a caller that has one) is keyed by its repr:
+        # serializing again is no key, CDR padding bytes are not guaranteed to be equal.
         key = msg if isinstance(msg, bytes) else repr(msg).encode()
-        if len(self._pending) > 64:
-            self._pending = {k: v for k, v in self._pending.items()
-                             if now - v[0] < self.window}
-        seen = self._pending.get(key)
-        if seen is not None and seen[1] != reader and now - seen[0] < self.window:
-            del self._pending[key]
+        pending = self._pending
+        while pending:
+            oldest = next(iter(pending.values()))
+            if now - oldest[0] < self.window and len(pending) < self.max_pending:
+                break
+            pending.popitem(last=False)
+        seen = pending.get(key)
+        if seen is not None and seen[1] != reader:
+            del pending[key]
             self.duplicates += 1
             return
-        self._pending[key] = (now, reader)
+        pending[key] = (now, reader)
+        pending.move_to_end(key)
+        if isinstance(msg, bytes) and not self.raw:
+            try:
+                msg = deserialize_message(msg, self.msg_type)
+            except Exception:  # noqa: BLE001 - a writer's garbage must not stop the node
+                self.malformed += 1
+                return
         self.callback(msg)
 
     def destroy(self, node) -> None:

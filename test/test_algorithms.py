@@ -48,13 +48,18 @@ def test_every_algorithm_reduces_its_loss_on_a_fixed_batch_and_moves_the_actor(a
     actor_before = {k: v.clone() for k, v in agent.actor.state_dict().items()}
     history = [agent.update(batch) for _ in range(40)]
     assert all(np.isfinite(list(m.values())).all() for m in history)
-    first, last = history[0]['critic_loss'], np.mean([m['critic_loss'] for m in history[-5:]])
+    # GCSL has no critic: its one loss is the actor's (the likelihood of the replay's actions).
+    loss = 'critic_loss' if algorithms.get(algo).critic else 'actor_loss'
+    first, last = history[0][loss], np.mean([m[loss] for m in history[-5:]])
     assert last < first, (algo, first, last)
     moved = max((agent.actor.state_dict()[k] - v).abs().max().item()
                 for k, v in actor_before.items())
     assert moved > 1e-4
     assert agent.updates == 40
-    assert {'critic_loss', 'actor_loss', 'critic_accuracy', 'entropy'} <= set(history[-1])
+    # TD3's critic is a regression (no accuracy) and its deterministic actor has no entropy.
+    expected = {'td3_her': {'critic_loss', 'actor_loss'}, 'gcsl': {'actor_loss', 'entropy'}}
+    assert expected.get(algo, {'critic_loss', 'actor_loss', 'critic_accuracy', 'entropy'}) <= \
+        set(history[-1])
     if algorithms.get(algo).consistency:
         assert history[-1]['consistency_loss'] > 0
 
@@ -114,6 +119,7 @@ def test_default_dnce_update_is_numerically_the_reference_algorithm():
     ({'algo': 'dnce_tc', 'consistency_weight': 0.0}, 'consistency_weight > 0'),
     ({'algo': 'dnce_tc', 'consistency_weight': -1.0}, 'must be >= 0'),
     ({'algo': 'c_learning', 'tau': 0.0}, 'tau must be'),
+    ({'algo': 'td3_her', 'task': 'fetch_push_image'}, 'needs goal positions'),
 ])
 def test_bad_algorithm_settings_are_refused_with_the_valid_values(overrides, message):
     with pytest.raises(ValueError, match=message):
@@ -139,13 +145,14 @@ def test_consistency_algorithms_need_batches_with_later_steps():
 
 def test_nan_in_a_batch_gives_nan_metrics_without_raising():
     spec = get_spec('fetch_reach')
-    for algo in ('dnce', 'dnce_tc', 'c_learning'):
+    for algo in ('dnce', 'dnce_tc', 'c_learning', 'td3_her', 'gcsl'):
         agent = Agent(spec, small_config(algo), torch.device('cpu'))
         batch = agent.sample_batch(random_walk_replay(spec), np.random.default_rng(0))
         batch['state'] = batch['state'].copy()
         batch['state'][0, 0] = np.nan
         metrics = agent.update(batch)
-        assert not np.isfinite(metrics['critic_loss'])
+        loss = 'critic_loss' if agent.critic is not None else 'actor_loss'
+        assert not np.isfinite(metrics[loss])
 
 
 @dataclasses.dataclass

@@ -41,8 +41,20 @@ class EndCounter(Node):
     def __init__(self):
         super().__init__('end_counter')
         self.ends = []
+        self.written = {}  # recorder node -> {topic: messages written}
         self.create_subscription(DiagnosticArray, 'episode_end', self.ends.append,
                                  wire.EVENT_QOS)
+        self.create_subscription(DiagnosticArray, wire.DIAGNOSTICS_TOPIC, self.on_diagnostics,
+                                 wire.DIAGNOSTICS_QOS)
+
+    def on_diagnostics(self, msg):
+        for status in msg.status:
+            if status.name.endswith(': recorder'):
+                self.written[status.name] = {kv.key: int(kv.value) for kv in status.values}
+
+    def recording(self, topic, recorders):
+        return (len(self.written) >= recorders
+                and all(c.get(topic, 0) > 0 for c in self.written.values()))
 
 
 @pytest.mark.dds
@@ -60,16 +72,21 @@ def test_live_recording_round_trips_in_mcap_and_sqlite3(tmp_path):
             wait_until(lambda: counter.count_publishers('episode_end') == 0
                        and counter.count_subscribers('episode_end') >= 3, 60.0,
                        lambda s: rclpy.spin_once(counter, timeout_sec=s), group, 'recorders')
-            # Nothing moves before the sim publishes, and DDS delivers nothing sent before a
-            # publisher matched a subscriber: start the policy first, give discovery time.
+            # DDS delivers nothing sent before a publisher matched a subscriber, and on a
+            # loaded machine a recorder can take seconds to match a new participant. The
+            # lockstep sim re-sends its first observation until answered: once both
+            # recorders have written it, they are matched, and the policy may start.
+            sim = group.start('sim_bridge', {'auto_reset': True, 'sample_goals': True,
+                                             'max_episode_steps': 20, 'end_on_success': False,
+                                             'seed': 3}, env=env, log_dir=tmp_path / 'logs')
+            wait_until(lambda: counter.recording('/observation', len(recorders)), 60.0,
+                       lambda s: rclpy.spin_once(counter, timeout_sec=s), group,
+                       'both recorders writing observations')
             policy = group.start('policy_node', {'training': True}, env=env,
                                  log_dir=tmp_path / 'logs')
             wait_until(lambda: counter.count_publishers('action') >= 1, 60.0,
                        lambda s: rclpy.spin_once(counter, timeout_sec=s), group, 'policy_node')
-            time.sleep(3.0)
-            sim = group.start('sim_bridge', {'auto_reset': True, 'sample_goals': True,
-                                             'max_episode_steps': 20, 'end_on_success': False,
-                                             'seed': 3}, env=env, log_dir=tmp_path / 'logs')
+            time.sleep(1.0)  # the recorders match the policy's action writer too
             wait_until(lambda: len(counter.ends) >= 30, 120.0,
                        lambda s: rclpy.spin_once(counter, timeout_sec=s), group, '30 episodes')
             policy.stop()

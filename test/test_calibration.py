@@ -99,3 +99,53 @@ def test_calibration_imports_no_torch():
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == 'False'
+
+
+def test_proper_scores_and_auc_by_hand():
+    assert calibration.log_loss([0.8, 0.25], [1, 0]) == pytest.approx(
+        -(np.log(0.8) + np.log(0.75)) / 2)
+    assert calibration.log_loss([1.0], [0]) == pytest.approx(-np.log(1e-6))  # clipped
+    assert calibration.brier([0.8, 0.25], [1, 0]) == pytest.approx((0.04 + 0.0625) / 2)
+    # Pairs (pos, neg): (0.9, 0.1) yes, (0.9, 0.5) yes, (0.5, 0.1) yes, (0.5, 0.5) half.
+    assert calibration.roc_auc([0.9, 0.5, 0.5, 0.1], [1, 1, 0, 0]) == pytest.approx(3.5 / 4)
+    assert calibration.roc_auc([-3.0, 7.0], [0, 1]) == 1.0  # any real scores
+    assert np.isnan(calibration.roc_auc([0.2, 0.3], [1, 1]))
+    with pytest.raises(ValueError, match='0/1'):
+        calibration.brier([0.5], [0.5])
+    # Calibrated predictions of a few hundred outcomes: an ECE of a few hundredths by chance.
+    floor = calibration.ece_if_calibrated(np.full(200, 0.5))
+    assert 0.02 < floor < 0.08
+    assert calibration.ece_if_calibrated(np.full(20000, 0.5)) < 0.01
+
+
+def test_isotonic_pools_violators_and_shrinks_blocks():
+    # Sorted by x: 0, 1, 0, 1 -> blocks [0], [1, 0] pooled to 0.5, [1].
+    x, p = calibration.isotonic([1.0, 2.0, 3.0, 4.0], [0, 1, 0, 1], prior=0.0)
+    np.testing.assert_allclose(x, [1.0, 2.5, 4.0])
+    np.testing.assert_allclose(p, [0.0, 0.5, 1.0])
+    _, p = calibration.isotonic([1.0, 2.0], [1, 1], prior=1.0)  # (2 + 0.5) / 3
+    np.testing.assert_allclose(p, [2.5 / 3])
+    # Weights count as repeated rows.
+    x, p = calibration.isotonic([0.0, 1.0], [1, 0], weights=[3, 1], prior=0.0)
+    np.testing.assert_allclose((x, p), ([0.25], [0.75]))
+    with pytest.raises(ValueError, match='outcomes in'):
+        calibration.isotonic([0.0], [2.0])
+
+
+def test_fit_logistic_recovers_known_coefficients_and_keeps_signs():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(40000, 3))
+    truth = np.array([1.2, -0.7, 0.0])
+    y = rng.random(40000) < 1 / (1 + np.exp(-(X @ truth + 0.4)))
+    w, b = calibration.fit_logistic(X, y, l2=1e-6)
+    np.testing.assert_allclose(w, truth, atol=0.05)
+    assert b == pytest.approx(0.4, abs=0.05)
+    # Ridge shrinks; asking the second coefficient to be >= 0 fixes it at 0 (not negative).
+    shrunk, _ = calibration.fit_logistic(X, y, l2=0.1)
+    assert np.all(np.abs(shrunk[:2]) < np.abs(w[:2]))
+    w, _ = calibration.fit_logistic(X, y, l2=1e-6, signs=[1, 1, 0])
+    assert w[1] == 0.0 and w[0] > 0.9
+    with pytest.raises(ValueError, match='signs'):
+        calibration.fit_logistic(X, y, signs=[1, 2, 0])
+    with pytest.raises(ValueError, match='l2'):
+        calibration.fit_logistic(X, y, l2=0.0)

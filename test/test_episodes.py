@@ -179,6 +179,21 @@ def test_bad_sizes_and_values_are_counted():
     assert assembler.counts['bad_observations'] == 2 and assembler.counts['bad_actions'] == 1
 
 
+def test_a_vector_of_the_wrong_length_is_refused_before_it_is_copied():
+    class Huge:
+        """A fuzzed message's values: 10^9 of them, far too costly to convert."""
+
+        def __len__(self):
+            return 10**9
+
+        def __array__(self, *args, **kwargs):
+            raise AssertionError('converted before its length was checked')
+    assembler = EpisodeAssembler(S, A)
+    assembler.observation(1, Huge())
+    assembler.action(1, Huge())
+    assert assembler.counts['bad_observations'] == 1 and assembler.counts['bad_actions'] == 1
+
+
 def test_observations_without_any_end_are_bounded():
     assembler = EpisodeAssembler(S, A, max_buffer=50)
     for k in range(120):

@@ -84,7 +84,7 @@ def test_list_and_unknown_name(capsys):
     assert cli.main(['experiment', '--list']) == 0
     listed = capsys.readouterr().out
     for name in ('prop1', 'prop2', 'maze', 'fetch_reach_all', 'predictions', 'optimisation',
-                 'offsets'):
+                 'offsets', 'fig3', 'fig4', 'fig6', 'fig7', 'fig9', 'fig11', 'fig12'):
         assert name in listed
     assert cli.main(['experiment', 'prop3']) == 2
     assert 'valid experiments: prop1, prop2, maze' in capsys.readouterr().err
@@ -159,6 +159,29 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     with pytest.raises(experiments.NotTrained):
         experiments.run_one(str(tmp_path), 'prop2', 'prop2', cell, 1, 200, train_missing=False)
     assert not experiments.run_dir(tmp_path, cell, 1, 200).exists()
+
+
+def test_a_cells_seeds_train_batched_in_one_process_each_as_its_own_run(
+        tmp_path, monkeypatch):
+    from training import trainer
+    calls = []
+    real = trainer.train_runs
+
+    def recording(configs, dirs, **kwargs):
+        calls.append(([(c.algo, c.seed) for c in configs], kwargs['resume']))
+        return real(configs, dirs, **kwargs)
+    monkeypatch.setattr(trainer, 'train_runs', recording)
+    exp = dataclasses.replace(experiments.get('prop2'), cells=experiments.get('prop2').cells[:2])
+    assert [c.algo for c in exp.cells] == ['mc_regression', 'dnce']
+    experiments.run_grid(exp, tmp_path, seeds=[0, 1], steps=100, progress=False)
+    # dnce batches its two seeds; mc_regression trains seed after seed (seed-major).
+    assert sorted(calls) == sorted([([('mc_regression', 0)], False),
+                                    ([('mc_regression', 1)], False),
+                                    ([('dnce', 0), ('dnce', 1)], False)])
+    for seed in (0, 1):
+        summary = json.loads((experiments.run_dir(tmp_path, exp.cells[1], seed, 100)
+                              / 'summary.json').read_text())
+        assert (summary['seed'], summary['env_steps'], summary['batched']) == (seed, 100, True)
 
 
 def test_unreachable_ray_address_is_one_line_and_starts_nothing(tmp_path, capsys):

@@ -87,7 +87,7 @@ def test_calibration_map_fits_held_out_rates_and_round_trips(tmp_path):
 
 @pytest.mark.parametrize('content, problem', [
     ('not json', 'unreadable'),
-    ('{"format": "other"}', 'is not a dnce_reach_calibration/1 file'),
+    ('{"format": "other"}', 'is not a dnce_reach_calibration/2 .*refit it with'),
     ('{"format": "dnce_reach_calibration/1", "log_q": [0, 1], "probability": [0.9, 0.2]}',
      'non-decreasing'),
     ('{"format": "dnce_reach_calibration/1", "log_q": [0, 1], "probability": [0.2, 1.5]}',
@@ -274,6 +274,10 @@ def test_dnce_forecast_calibrates_then_plots_against_what_happened(tmp_path, cap
     assert main(base + ['--calibrate', '--seed', '1000']) == 0
     cal = fc.CalibrationMap.load(fc.calibration_path(path))
     assert cal.meta['goals'] == 6 and cal.meta['env_seeds'] == '1000..1005'
+    # fetch_reach reaches every goal: no failures to fit features on, a constant map; the
+    # held-out goals' figures are in the file.
+    assert 'constant' in cal.meta['index'] and cal.meta['validation']['all']['goals'] == 2
+    assert set(cal.meta['goal_sources']) == {'env', 'box'}
     capsys.readouterr()
     out = tmp_path / 'out'
     assert main(base + ['--out', str(out), '--episodes', '1', '--pairs', '300']) == 0

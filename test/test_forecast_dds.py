@@ -69,7 +69,11 @@ def test_forecasts_are_stamped_by_their_observation_and_unlikely_goals_refused(t
                        w.spin, group, 'a labelled goal marker')
             assert w.forecasts, 'no reach_forecast'
             stamps = set(w.observations)
-            for msg in w.forecasts:
+            # On a loaded machine the watcher's reader can match sim_bridge's writer after
+            # its first observation went out: forecasts from before that are not checked.
+            seen = [m for m in w.forecasts if wire.stamp_key(m.header.stamp) >= min(stamps)]
+            assert len(seen) >= len(w.forecasts) - 2, (len(seen), len(w.forecasts))
+            for msg in seen:
                 assert wire.stamp_key(msg.header.stamp) in stamps
                 assert np.all(np.isfinite(msg.position))
                 f = forecast_from_fields(list(msg.name), list(msg.position), SPEC.control_dt)

@@ -104,7 +104,9 @@ def test_policy_node_swaps_actors_between_steps_and_refuses_unreadable_files(tmp
     (tmp_path / 'garbage.safetensors').write_bytes(b'\x00' * 64)
     env = ros_environment()
     with ProcessGroup() as group:
-        policy = group.start('policy_node', {'checkpoint': str(tmp_path / 'a.safetensors')},
+        # The actors' own actions, to compare with actor a and b (no scripted last leg).
+        policy = group.start('policy_node', {'checkpoint': str(tmp_path / 'a.safetensors'),
+                                             'final_approach_radius': 0.0},
                              env=env, log_dir=tmp_path)
         probe = Probe()
         wait_until(lambda: probe.count_subscribers('observation') >= 1

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from training import losses, quantities
-from training.networks import DistributionalCritic
+from training.networks import DistributionalCritic, squashed_gaussian
 
 
 def softplus(x):
@@ -202,3 +202,51 @@ def test_actor_and_alpha_losses_by_hand():
     # Entropy (-log pi) is above the target 0 on average: alpha should fall.
     assert log_alpha.grad.item() == pytest.approx(0.5 * np.mean(-log_prob)) and \
         log_alpha.grad.item() > 0
+
+
+def test_td3_target_takes_the_smaller_twin_and_clips_to_the_value_range():
+    gamma = 0.9  # values of the {0, 1} reward lie in [0, 1 / (1 - gamma)] = [0, 10]
+    reward = [1.0, 0.0, 0.0, 0.0]
+    next_q = [[2.0, 3.0], [5.0, 4.0], [200.0, 150.0], [-1.0, 0.5]]
+    # 1 + 0.9 * 2; 0.9 * 4; 0.9 * 150 = 135 clipped to 10; 0.9 * -1 clipped to 0.
+    by_hand = [2.8, 3.6, 10.0, 0.0]
+    target = losses.td3_target(t(reward), t(next_q), gamma)
+    np.testing.assert_allclose(target.numpy(), by_hand, rtol=1e-12)
+
+
+def test_td3_her_critic_loss_sums_the_twins_mean_squared_errors_by_hand():
+    q = t([[2.5, 3.0], [3.0, 4.0], [9.0, 11.0], [0.5, -0.5]]).requires_grad_(True)
+    target = t([2.8, 3.6, 10.0, 0.0]).requires_grad_(True)
+    # Twin 1: errors -0.3, -0.6, -1, 0.5; twin 2: 0.2, 0.4, 1, -0.5.
+    twin1 = (0.09 + 0.36 + 1.0 + 0.25) / 4
+    twin2 = (0.04 + 0.16 + 1.0 + 0.25) / 4
+    value = losses.td3_her_critic_loss(q, target)
+    assert value.item() == pytest.approx(twin1 + twin2, rel=1e-12)
+    value.backward()
+    assert target.grad is None  # the target is a constant of the regression
+    assert q.grad[0, 0].item() == pytest.approx(2 * (2.5 - 2.8) / 4, rel=1e-12)
+    assert losses.deterministic_actor_loss(t([1.0, -3.0])).item() == pytest.approx(1.0)
+
+
+def gaussian_log_pdf(x, mean, log_std):
+    return -0.5 * ((x - mean) / math.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+
+
+def test_gcsl_loss_is_the_tanh_gaussian_nll_of_the_stored_action_by_hand():
+    mean = [[0.1, -0.2], [0.0, 2.0]]
+    log_std = [[-0.5, 0.3], [0.0, -1.0]]
+    action = [[0.5, -0.9], [1.0, 0.3]]  # a saturated 1.0 is read as 1 - 1e-6
+    nll = []
+    for m, s, a in zip(mean, log_std, action):
+        log_p = 0.0
+        for mi, si, ai in zip(m, s, a):
+            ai = min(max(ai, -1 + 1e-6), 1 - 1e-6)
+            log_p += gaussian_log_pdf(math.atanh(ai), mi, si) - math.log(1 - ai * ai)
+        nll.append(-log_p)
+    value = losses.gcsl_loss(t(mean), t(log_std), t(action))
+    assert value.item() == pytest.approx(np.mean(nll), rel=1e-9)
+    # The value is the density the actor samples from: tanh of its Gaussian, Jacobian and all.
+    torch.manual_seed(0)
+    m, s = torch.randn(5, 3, dtype=torch.float64), 0.3 * torch.randn(5, 3, dtype=torch.float64)
+    a, log_prob = squashed_gaussian(m, s, torch.randn(5, 3, dtype=torch.float64))
+    assert losses.gcsl_loss(m, s, a).item() == pytest.approx(-log_prob.mean().item(), rel=1e-9)

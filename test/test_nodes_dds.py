@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 import rclpy
+import rclpy.executors
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -48,6 +49,71 @@ def test_arm_reaches_goals_sent_from_another_process(tmp_path, ros_context):
     assert sum(reached) >= 8, results
     # Every action answered an observation of the sim with the same stamp.
     assert client.latencies_ns, 'no action was paired with an observation by stamp'
+
+
+def test_first_observation_of_each_episode_is_answered_for_its_own_goal(tmp_path, ros_context):
+    """The sim publishes each episode's goal just before its first observation (same stamp)."""
+    from dnce_ros.control.policy import default_checkpoint, load_actor
+    env = ros_environment()
+    node = Node('episode_probe', context=ros_context)
+    goals, states, actions = {}, {}, {}
+    node.create_subscription(PoseStamped, 'goal', lambda m: goals.__setitem__(
+        wire.stamp_key(m.header.stamp), wire.goal_position_from_pose(m, 'fetch_reach')),
+        wire.GOAL_QOS)
+    node.create_subscription(JointState, 'observation', lambda m: states.setdefault(
+        wire.stamp_key(m.header.stamp), np.array(m.position)), wire.CONTROL_QOS)
+    node.create_subscription(JointState, 'action', lambda m: actions.__setitem__(
+        wire.stamp_key(m.header.stamp), np.array(m.position)), wire.CONTROL_QOS)
+    executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    with ProcessGroup() as group:
+        # The learned actor's own answers (no last leg), to compare with the actor here.
+        group.start('policy_node', {'task': 'fetch_reach', 'final_approach_radius': 0.0},
+                    env=env, log_dir=tmp_path)
+        wait_until(lambda: node.count_subscribers('goal') >= 3
+                   and node.count_subscribers('observation') >= 1, 60.0,
+                   lambda s: executor.spin_once(timeout_sec=s), group, 'policy_node')
+        group.start('sim_bridge', {'task': 'fetch_reach', 'seed': 11, 'auto_reset': True,
+                                   'sample_goals': True, 'max_episode_steps': 12},
+                    env=env, log_dir=tmp_path)
+        answered = lambda: sum(k in actions for k in goals)  # noqa: E731
+        wait_until(lambda: answered() >= 25, 120.0,
+                   lambda s: executor.spin_once(timeout_sec=s), group, '25 episodes')
+        group.check()
+    executor.shutdown()
+    node.destroy_node()
+    actor = load_actor(default_checkpoint('fetch_reach'), SPEC)
+    order = sorted(goals)
+    checked = 0
+    for previous, stamp in zip(order, order[1:]):
+        if stamp not in actions or stamp not in states:
+            continue
+        own, old = (actor(np.concatenate([states[stamp], SPEC.goal_from_position(g)])[None])[0]
+                    for g in (goals[stamp], goals[previous]))
+        assert not np.allclose(own, old, atol=1e-4)  # the two goals call for other actions
+        np.testing.assert_allclose(actions[stamp], own, atol=1e-5,
+                                   err_msg=f'episode starting at {stamp} ns')
+        checked += 1
+    assert checked >= 20
+
+
+def test_policy_node_exits_cleanly_on_ctrl_c_while_answering(tmp_path, ros_context):
+    env = ros_environment()
+    with ProcessGroup() as group:
+        sim = group.start('sim_bridge', {'task': 'fetch_reach', 'auto_reset': True,
+                                         'sample_goals': True}, env=env, log_dir=tmp_path)
+        policy = group.start('policy_node', {'task': 'fetch_reach'}, env=env, log_dir=tmp_path)
+        node = Node('shutdown_probe', context=ros_context)
+        actions = []
+        node.create_subscription(JointState, 'action', actions.append, wire.CONTROL_QOS)
+        wait_until(lambda: len(actions) > 50, 60.0, lambda s: rclpy.spin_once(
+            node, executor=rclpy.executors.SingleThreadedExecutor(context=ros_context),
+            timeout_sec=s), group, 'actions')
+        node.destroy_node()
+        # SIGINT mid-episode, with the control path, forecast and loader threads running.
+        assert policy.stop() == 0, policy.log_tail(30)
+        assert 'terminate called' not in policy.log_tail(30)
+        assert sim.alive()
 
 
 @pytest.fixture(autouse=True)

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from training.replay import EpisodeReplay, sample_future_offsets
+from training.replay import EpisodeReplay, sample_future_offsets, sample_uniform_offsets
 from training.transitions import sample_with_steps
 
 
@@ -25,6 +25,36 @@ def test_offsets_follow_the_truncated_geometric(n, gamma):
     if n > 1:
         counts = np.bincount(offsets, minlength=n + 1)[1:]
         assert chi_square_p(counts, truncated_geometric(n, gamma)) > 1e-3
+
+
+@pytest.mark.parametrize('n', [1, 7, 50])
+def test_uniform_offsets_are_uniform_on_the_rest_of_the_episode(n):
+    # HER's 'future' strategy and GCSL: every later step alike.
+    offsets = sample_uniform_offsets(np.full(30_000, n), np.random.default_rng(n))
+    assert offsets.min() >= 1 and offsets.max() <= n
+    if n > 1:
+        counts = np.bincount(offsets, minlength=n + 1)[1:]
+        assert chi_square_p(counts, np.full(n, 1.0 / n)) > 1e-3
+
+
+def test_uniform_hindsight_of_the_replay_and_of_sample_with_steps():
+    # Episodes of 10 steps: t uniform on 0..9, dt | t uniform on 1..10-t.
+    steps = 10
+    replay = make_replay([steps] * 64)
+    rng = np.random.default_rng(2)
+    offsets = np.concatenate([replay.sample(64, 0.8, rng, hindsight='uniform')['offset']
+                              for _ in range(600)])
+    law = sum(np.pad(np.full(steps - t, 1.0 / (steps - t)), (0, t)) for t in range(steps))
+    counts = np.bincount(offsets, minlength=steps + 1)[1:]
+    assert chi_square_p(counts, law / steps) > 1e-3
+    # sample_with_steps draws the same rows and offsets as the replay, and s_{t+1} beside them.
+    plain = replay.sample(64, 0.8, np.random.default_rng(5), hindsight='uniform')
+    batch = sample_with_steps(replay, 64, 0.8, np.random.default_rng(5), 1, 'uniform')
+    for key in plain:
+        np.testing.assert_array_equal(batch[key], plain[key])
+    np.testing.assert_array_equal(batch['next_state'][:, 1], batch['state'][:, 1] + 1)
+    with pytest.raises(ValueError, match='geometric, uniform'):
+        replay.sample(4, 0.8, rng, hindsight='final')
 
 
 def make_replay(episode_lengths, capacity=None, state_dim=2):

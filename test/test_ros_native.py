@@ -8,7 +8,8 @@ from sim_bridge import wire
 from sim_bridge.session import HeldAction, SimSession
 from sim_bridge.tasks import get_spec
 from dnce_ros.control.commands import (GoalTracker, StandardTopicsObserver, Workspace,
-                                       achieved_position, twist_command)
+                                       achieved_position, approaches_directly, final_approach,
+                                       twist_command)
 from dnce_ros.control.controller import PolicyController
 from dnce_ros.orchestration import learn
 from dnce_ros.orchestration.processes import clock_topic, node_command
@@ -141,6 +142,73 @@ def test_twist_is_the_action_in_metres_per_second_clamped_to_speed_and_box():
     assert twist_command(get_spec('toy_trap'), np.array([1.0, 0.0]), centre, ws) is None
     assert Workspace.around_goals(SPEC, 1.0, low=[1, 1], high=[2, 2, 2]).problem()
     assert 'below' in Workspace.around_goals(SPEC, 1.0, low=[1, 1, 3], high=[2, 2, 2]).problem()
+
+
+def test_a_goal_stamped_just_ahead_waits_for_the_state_of_its_time():
+    from dnce_ros.control.policy import default_checkpoint, load_actor
+    actor = load_actor(default_checkpoint('fetch_reach'), SPEC)
+    c = PolicyController(SPEC, actor, True, 0, Workspace.around_goals(SPEC, 1.0))
+    dt = round(SPEC.control_dt * 1e9)
+    old, new = np.array(SPEC.goal_high) - 0.01, np.array(SPEC.goal_low) + 0.01
+    at_old = np.r_[old + 0.01, np.zeros(7)]   # within the success radius of the old goal
+    away = np.r_[new, np.zeros(7)]
+    started = c.set_goal(old, 0)              # unstamped, no state yet: at once
+    assert started.replaced is None and c.command(away, 10 * dt).outcome is None
+    # The sim's next episode: its goal is stamped with its first observation's stamp, and
+    # arrives before the previous episode's last state (stamp 11 dt) has been answered.
+    assert c.set_goal(new, 12 * dt) is None
+    last = c.command(at_old, 11 * dt)
+    assert last.outcome.outcome == 'reached' and last.started is None  # judged on its own goal
+    first = c.command(at_old, 12 * dt)
+    assert first.started is not None and first.started.replaced is None  # old was reached
+    np.testing.assert_array_equal(c.policy.goal_position, new)
+    obs = np.concatenate([at_old, SPEC.goal_from_position(new)])[None]
+    np.testing.assert_allclose(first.action, actor(obs, True)[0], atol=1e-6)
+    # Stamped in the past, unstamped, or far ahead (another clock): at once.
+    for key in (5 * dt, 0, 10**18):
+        assert c.set_goal(old, key) is not None
+    # Superseded while waiting: the waiting goal never starts.
+    assert c.set_goal(new, 13 * dt) is None
+    assert c.set_goal(old, 0).position.tolist() == old.tolist()
+    assert c.command(at_old, 13 * dt).started is None
+    with pytest.raises(ValueError, match='not finite'):
+        c.set_goal(np.array([np.nan, 0, 0]), 14 * dt)
+
+
+def test_final_approach_steps_onto_the_goal_only_inside_its_radius():
+    goal = np.array([1.30, 0.70, 0.50])
+    state = np.r_[goal + [0.02, -0.01, 0.0], np.zeros(7)]
+    action = np.array([0.1, 0.2, 0.3, 0.9])
+    # 2 cm / 1 cm off at 0.05 m per unit action: (-0.4, 0.2, 0); the gripper channel stays.
+    np.testing.assert_allclose(final_approach(SPEC, action, state, goal, 0.05),
+                               [-0.4, 0.2, 0.0, 0.9])
+    np.testing.assert_array_equal(final_approach(SPEC, action, state, goal, 0.02), action)
+    np.testing.assert_array_equal(final_approach(SPEC, action, state, goal, 0.0), action)
+    assert approaches_directly(SPEC) and approaches_directly(get_spec('maze2d_stochastic'))
+    for other in ('fetch_push', 'sawyer_push', 'sawyer_bin', 'toy_trap'):
+        assert not approaches_directly(get_spec(other))  # the goal point is not the effector
+    push = get_spec('fetch_push')
+    np.testing.assert_array_equal(final_approach(push, action, np.zeros(25), goal, 1.0), action)
+
+
+def test_final_approach_ends_fetch_reach_at_the_pose_where_the_policy_alone_does_not():
+    from dnce_ros.control.policy import default_checkpoint, load_actor
+    from sim_bridge import tasks
+    actor = load_actor(default_checkpoint('fetch_reach'), SPEC)
+    env = tasks.make('fetch_reach')
+    ends = {}
+    for radius in (0.0, 0.05):
+        c = PolicyController(SPEC, actor, True, 0, Workspace.around_goals(SPEC, 1.0),
+                             final_approach_radius=radius)
+        distances = []
+        for episode in range(5):
+            obs, _ = env.reset(seed=500 + episode)
+            c.set_goal(env.goal_position)
+            for step in range(SPEC.episode_steps):
+                obs, *_ = env.step(c.command(obs[:SPEC.state_dim], step).action)
+            distances.append(env.goal_distance())
+        ends[radius] = np.median(distances)
+    assert ends[0.05] < 0.005 < 0.015 < ends[0.0]
 
 
 def test_controller_zeroes_commands_when_stopped_and_sends_none_without_a_goal():

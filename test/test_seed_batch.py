@@ -13,7 +13,7 @@ from training import checkpoint, seed_batch
 from training.agent import Agent
 from training.config import TrainConfig
 from training.seed_batch import SeedBatch
-from training.trainer import train, train_seeds
+from training.trainer import train, train_seeds, train_tasks
 
 SPEC = get_spec('fetch_reach')
 SEEDS = [0, 1, 2]
@@ -169,6 +169,38 @@ def test_a_batched_run_writes_each_seed_as_its_single_run(tmp_path):
     more = train_seeds(TrainConfig(**{**TINY, 'total_env_steps': 360}), [3, 1],
                        tmp_path / 'batched', resume=True, progress=False)
     assert [r['updates'] for r in more['runs']] == [162, 162]
+
+
+def test_tasks_of_one_shape_train_batched_each_as_its_single_run(tmp_path):
+    sawyer = {**TINY, 'total_env_steps': 300, 'min_replay': 300, 'eval_every': 300}
+    sawyer.pop('task')
+    config = TrainConfig(**{**sawyer, 'total_env_steps': 600})
+    summary = train_tasks(config, ['sawyer_push', 'sawyer_bin'], [2], tmp_path / 'both',
+                          progress=False)
+    assert summary['batched'] and set(summary['final_success']) == {
+        'sawyer_push/seed_2', 'sawyer_bin/seed_2'}
+    single = train(TrainConfig(**{**sawyer, 'total_env_steps': 600}, task='sawyer_bin', seed=2),
+                   tmp_path / 'single', progress=False)
+    mine, meta = checkpoint.read(tmp_path / 'both' / 'sawyer_bin' / 'seed_2' /
+                                 'checkpoint.safetensors')
+    reference, _ = checkpoint.read(tmp_path / 'single' / 'checkpoint.safetensors')
+    assert meta['config']['task'] == 'sawyer_bin' and single['updates'] > 0
+    for key in mine:
+        torch.testing.assert_close(mine[key], reference[key], rtol=1e-3, atol=1e-4)
+    push, _ = checkpoint.read(tmp_path / 'both' / 'sawyer_push' / 'seed_2' /
+                              'checkpoint.safetensors')
+    assert not torch.allclose(push['actor.mean.weight'], mine['actor.mean.weight'])
+
+
+def test_tasks_of_other_shapes_are_refused_by_what_differs(tmp_path):
+    with pytest.raises(ValueError, match='fetch_reach and sawyer_push cannot train in one '
+                       'batch: obs_dim 20 vs 14'):
+        train_tasks(TrainConfig(), ['fetch_reach', 'sawyer_push'], [0], tmp_path)
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli.main', 'train', '--tasks',
+                           'sawyer_push', 'sawyer_teleport', '--out', str(tmp_path / 'run'),
+                           '--quiet'], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "unknown task 'sawyer_teleport'" in proc.stderr
+    assert not (tmp_path / 'run').exists()
 
 
 @pytest.mark.skipif(not seed_batch.bf16_supported(torch.device('cpu')),

@@ -172,6 +172,46 @@ def test_relabelled_state_looks_like_commanded_goal(name):
     np.testing.assert_allclose(relabelled[1], commanded, atol=1e-6)
 
 
+@pytest.mark.parametrize('name', VECTOR_TASKS)
+def test_goal_reached_on_goal_halves_is_the_envs_success_rule(name):
+    # The reward of TD3 + HER: success of a relabelled state for a goal, without the env.
+    env, spec = env_for(name), tasks.get_spec(name)
+    states, goals, successes = [], [], []
+    for seed in range(3):
+        obs, info = env.reset(seed=seed)
+        if seed == 2:  # a goal at the goal point: reached from the start
+            obs, info = env.reset(seed=seed, options={'goal_position': env.goal_point_position()})
+        for action in [None] + actions_for(env, 10, seed):
+            if action is not None:
+                obs, _, _, _, info = env.step(action)
+            states.append(obs[:spec.state_dim])
+            goals.append(obs[spec.state_dim:])
+            successes.append(info['is_success'])
+    reached = spec.goal_reached(spec.goal_from_state(np.array(states)), np.array(goals))
+    np.testing.assert_array_equal(reached, successes)
+    assert any(successes)
+    # The goal point of a commanded goal half is the commanded position.
+    position = env.goal_point_position()
+    n = spec.position_dims
+    np.testing.assert_allclose(spec.goal_point_of(spec.goal_from_position(position)),
+                               position[:n], atol=1e-12)
+
+
+def test_goal_reached_by_hand_with_the_goal_offset_and_one_hot_states():
+    # sawyer_bin commands the hand 3 cm above the block: the rule still compares the block.
+    spec = tasks.get_spec('sawyer_bin')
+    goal = spec.goal_from_position([0.1, 0.7, 0.05])
+    state = np.array([[0.0, 0.0, 0.0, 1.0, 0.1, 0.7, 0.09],    # block 4 cm off: reached
+                      [0.1, 0.7, 0.05, 1.0, 0.1, 0.7, 0.11]])  # 6 cm off (hand at goal): not
+    assert spec.goal_reached(spec.goal_from_state(state), goal).tolist() == [True, False]
+    trap = tasks.get_spec('toy_trap')
+    one_hot = np.eye(4)
+    reached = trap.goal_reached(one_hot, one_hot[[3, 1, 2, 3]])
+    assert reached.tolist() == [False, True, True, True]
+    with pytest.raises(ValueError, match='image goal'):
+        tasks.get_spec('fetch_reach_image').goal_point_of(np.zeros(64 * 64 * 3))
+
+
 def test_official_goal_layouts():
     push = tasks.get_spec('fetch_push').goal_from_position([1.3, 0.7, 0.42])
     assert push[:6].tolist() == [1.3, 0.7, 0.42] * 2 and not push[6:].any()

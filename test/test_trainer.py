@@ -73,6 +73,28 @@ def test_eval_cli_reports_success_of_the_shipped_checkpoint():
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result['episodes'] == 3 and 0.0 <= result['success'] <= 1.0
+    # Precision: where the full-length episodes end, as a distribution.
+    assert 0.0 <= result['final_distance_median'] <= result['final_distance_p90']
+
+
+def test_evaluation_reports_where_full_length_episodes_settle():
+    from sim_bridge import tasks
+    from training.evaluation import evaluate
+    env = tasks.make('toy_chain')
+    # toy_chain has no control: every episode runs its whole length and ends where the chain
+    # put it; the distances are those of the end states to the episode's goal.
+    result = evaluate(env, lambda obs: np.zeros((len(obs), 1)), 20, seed=3)
+    ends = []
+    for episode in range(20):
+        env.reset(seed=3 + episode)
+        done = False
+        while not done:
+            _, _, terminated, truncated, _ = env.step(np.zeros(1))
+            done = terminated or truncated
+        ends.append(env.goal_distance())
+    assert result['final_distance_median'] == pytest.approx(np.median(ends))
+    assert result['final_distance_p90'] == pytest.approx(np.percentile(ends, 90))
+    assert result['final_distance'] == pytest.approx(np.mean(ends))
 
 
 def test_trainer_and_learner_share_one_run_directory_owner(tmp_path):

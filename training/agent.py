@@ -7,6 +7,11 @@ step on the actor, which maximises that critic's score of its own action with ha
 goals swapped for goals of other rows ("random goals", Table 1). The algorithm names and
 what each needs live in ``training.algorithms``; the losses in ``training.losses``.
 
+The two non-contrastive baselines of App. D.1 differ in the actor step (``_actor_*`` per
+``Algorithm.actor``): TD3 + HER trains a deterministic actor (the mode tanh(mean) of the
+same Gaussian actor network) on Q1 every ``policy_delay`` updates, and GCSL has no critic
+and fits the actor to the replay's actions by maximum likelihood.
+
 Image tasks (a spec with ``image_shape``) get Atari-CNN networks and a learned entropy
 coefficient (target entropy 0, as the official code); state tasks use ``config.alpha``.
 """
@@ -22,12 +27,17 @@ from sim_bridge.tasks import TaskSpec
 from training import algorithms, losses, quantities
 from training.config import TrainConfig
 from training.networks import (AtariTorso, DistributionalCritic, LogAlpha, TanhGaussianActor,
-                               TwinCritic)
+                               TwinCritic, TwinQ, squashed_gaussian)
 from training.replay import EpisodeReplay
 from training.transitions import sample_with_steps
 
 TARGET_ENTROPY = 0.0   # for the learned alpha of image tasks (official contrastive RL code)
 C_LEARNING_MAX_WEIGHT = 20.0
+# TD3 (Fujimoto et al. 2018): target policy smoothing noise N(0, 0.2^2) clipped to +-0.5 and
+# exploration noise N(0, 0.1^2), in units of the [-1, 1] action box.
+TD3_TARGET_NOISE, TD3_NOISE_CLIP, TD3_EXPLORATION_NOISE = 0.2, 0.5, 0.1
+# HER 'future' with k = 4 relabelled goals per original one: 1 - 1/(1 + k) = 0.8 of the goals.
+HER_FUTURE_RATIO = 0.8
 
 
 def pick_device(name: str | None = None) -> torch.device:
@@ -67,6 +77,9 @@ class Agent:
         self.algo = algorithms.get(config.algo)
         image_shape = getattr(spec, 'image_shape', None)
         self.image_shape = tuple(image_shape) if image_shape else None
+        if self.algo.success_reward and self.image_shape is not None:
+            raise ValueError(f'algo {self.algo.name!r} needs goal positions for its reward: '
+                             f'state tasks only')
         self.actor = TanhGaussianActor(spec.obs_dim, spec.action_dim, config.hidden,
                                        self.image_shape).to(device)
         bins = config.bins if self.algo.distributional else 1
@@ -75,17 +88,25 @@ class Agent:
             return DistributionalCritic(spec.state_dim, spec.action_dim, spec.state_dim, bins,
                                         config.repr_dim, config.hidden, self.image_shape)
 
-        self.critic = (TwinCritic(make_critic) if self.algo.temporal_difference
-                       else make_critic()).to(device)
+        self.critic = self.critic_optimizer = None
+        if self.algo.critic == 'mlp':
+            self.critic = TwinQ(spec.state_dim, spec.action_dim, spec.state_dim,
+                                config.hidden).to(device)
+        elif self.algo.critic:
+            self.critic = (TwinCritic(make_critic) if self.algo.temporal_difference
+                           else make_critic()).to(device)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(),
                                                 lr=config.learning_rate, fused=True)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(),
-                                                 lr=config.learning_rate, fused=True)
-        self.target_critic = None
+        if self.critic is not None:
+            self.critic_optimizer = torch.optim.Adam(self.critic.parameters(),
+                                                     lr=config.learning_rate, fused=True)
+        self.target_critic = self.target_actor = None
         if self.algo.temporal_difference:
             self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        if self.algo.actor == 'deterministic':  # TD3's target policy, EMA of the actor
+            self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
         self.log_alpha = self.alpha_optimizer = None
-        if self.image_shape is not None:
+        if self.image_shape is not None and self.algo.actor == 'sac':
             self.log_alpha = LogAlpha().to(device)
             self.alpha_optimizer = torch.optim.Adam(self.log_alpha.parameters(),
                                                     lr=config.learning_rate)
@@ -100,10 +121,18 @@ class Agent:
                     if isinstance(torso, AtariTorso):
                         torso.bf16 = self.precision == 'bf16'
         self.updates = 0
+        # Metrics of the last actor step, reported by the updates between (policy_delay > 1).
+        self._actor_metrics: dict[str, float] = {}
 
     def modules_to_save(self) -> dict[str, torch.nn.Module]:
-        """Every module a checkpoint holds: 'actor', 'critic' and ``extra_modules``."""
-        return {'actor': self.actor, 'critic': self.critic, **self.extra_modules()}
+        """Every module a checkpoint holds: 'actor', 'critic' (if any) and ``extra_modules``."""
+        critic = {} if self.critic is None else {'critic': self.critic}
+        return {'actor': self.actor, **critic, **self.extra_modules()}
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        """Every optimizer a checkpoint holds: 'actor', 'critic' (if any) and the extra ones."""
+        critic = {} if self.critic_optimizer is None else {'critic': self.critic_optimizer}
+        return {'actor': self.actor_optimizer, **critic, **self.extra_optimizers()}
 
     def rng_state(self) -> torch.Tensor:
         """State of the generator this agent samples from (saved for resume)."""
@@ -118,6 +147,8 @@ class Agent:
         extra = {}
         if self.target_critic is not None:
             extra['target_critic'] = self.target_critic
+        if self.target_actor is not None:
+            extra['target_actor'] = self.target_actor
         if self.log_alpha is not None:
             extra['log_alpha'] = self.log_alpha
         return extra
@@ -129,15 +160,33 @@ class Agent:
         """Sample a training batch with whatever later steps this algorithm needs."""
         cfg = self.config
         if not self.algo.batch_keys:
-            return replay.sample(cfg.batch_size, cfg.gamma, rng)
+            return replay.sample(cfg.batch_size, cfg.gamma, rng, hindsight=self.algo.hindsight)
         max_step = cfg.bins - 1 if self.algo.consistency == 'multi_step' else 1
-        return sample_with_steps(replay, cfg.batch_size, cfg.gamma, rng, max_step)
+        return sample_with_steps(replay, cfg.batch_size, cfg.gamma, rng, max_step,
+                                 self.algo.hindsight)
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        """
+        Actions for a batch of observations: the policy mode, or the exploring policy.
+
+        Exploring is sampling the Gaussian, except for TD3's deterministic actor: uniform
+        random actions before its first update (TD3's start steps; ``min_replay`` is
+        collected "with random actions"), then the mode plus N(0, 0.1^2) noise, clipped to
+        the action box.
+        """
         with torch.no_grad():
             obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
-            action = (self.actor.mode(obs_t) if deterministic
-                      else self.actor.sample(obs_t, self.generator)[0])
+            if deterministic:
+                action = self.actor.mode(obs_t)
+            elif self.algo.actor != 'deterministic':
+                action = self.actor.sample(obs_t, self.generator)[0]
+            else:
+                mode = self.actor.mode(obs_t)
+                if self.updates == 0:
+                    action = torch.rand(mode.shape, generator=self.generator) * 2 - 1
+                else:
+                    noise = torch.randn(mode.shape, generator=self.generator)
+                    action = (mode.cpu() + TD3_EXPLORATION_NOISE * noise).clamp(-1.0, 1.0)
         return action.cpu().numpy()
 
     def to_tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -148,10 +197,27 @@ class Agent:
         return out
 
     def relabel(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """
+        Goals from the batch's future states (and, for TD, the achieved goal of s_{t+1}).
+
+        TD3 + HER (``success_reward``): HER's 'future' strategy keeps the future-state goal
+        of a row with probability 0.8 (k = 4); the replay stores no commanded goals (it is
+        reward-free, as the official contrastive RL code), so the other rows take the goal of
+        the previous row, another episode's future state: a draw from the goal marginal, as
+        the actor's and C-learning's random goals. The reward is the task's success rule,
+        r = 1[goal_reached(goal_from_state(s_{t+1}), g)].
+        """
         batch = dict(batch)
         batch['goal'] = self.spec.goal_from_state(batch['future_state'])
         if self.algo.temporal_difference:
             batch['next_goal'] = self.spec.goal_from_state(batch['next_state'])
+        if self.algo.success_reward:
+            goal = batch['goal']
+            # Drawn from the CPU generator, as the actor's random goals.
+            keep = (torch.rand(len(goal), generator=self.generator) < HER_FUTURE_RATIO).numpy()
+            batch['goal'] = np.where(keep[:, None], goal, np.roll(goal, 1, axis=0))
+            batch['reward'] = self.spec.goal_reached(batch['next_goal'], batch['goal']).astype(
+                np.float32)
         return batch
 
     def policy_obs(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
@@ -188,17 +254,26 @@ class Agent:
             raise KeyError(f'algo {self.algo.name!r} needs batches from Agent.sample_batch '
                            f'(missing {sorted(missing)})')
         b = self.to_tensors(self.relabel(batch))
-        critic_loss, metrics = getattr(self, '_critic_' + self.algo.family)(b)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        metrics['critic_grad_norm'] = grad_norm(self.critic.parameters())
-        self.critic_optimizer.step()
-        if self.target_critic is not None:
-            # EMA target (rate tau), as optax.incremental_update in the official code.
-            torch._foreach_lerp_(list(self.target_critic.parameters()),
-                                 list(self.critic.parameters()), self.config.tau)
-        metrics['critic_loss'] = critic_loss.item()
-        metrics.update(self._actor_step(b))
+        metrics: dict[str, float] = {}
+        if self.critic is not None:
+            critic_loss, metrics = getattr(self, '_critic_' + self.algo.family)(b)
+            self.critic_optimizer.zero_grad(set_to_none=True)
+            critic_loss.backward()
+            metrics['critic_grad_norm'] = grad_norm(self.critic.parameters())
+            self.critic_optimizer.step()
+            metrics['critic_loss'] = critic_loss.item()
+        # TD3's delayed policy updates: the actor and the targets move on every
+        # policy_delay-th update (the 2nd, 4th, ... for 2, as the reference code).
+        delay = self.algo.policy_delay
+        if self.updates % delay == delay - 1:
+            self._actor_metrics = getattr(self, '_actor_' + self.algo.actor)(b)
+            for target, online in ((self.target_critic, self.critic),
+                                   (self.target_actor, self.actor)):
+                if target is not None:
+                    # EMA target (rate tau), as optax.incremental_update in the official code.
+                    torch._foreach_lerp_(list(target.parameters()), list(online.parameters()),
+                                         self.config.tau)
+        metrics.update(self._actor_metrics)
         self.updates += 1
         return metrics
 
@@ -249,6 +324,27 @@ class Agent:
         return loss, {'critic_accuracy': self._top1(logits.mean(-1)),
                       'td_weight': weight.mean().item()}
 
+    def _critic_td3_her(self, b):
+        """TD3's clipped double-Q regression on the HER reward (``relabel``)."""
+        target, _ = self._td3_target(b)
+        q = self.critic(b['state'], b['action'], b['goal'])
+        return losses.td3_her_critic_loss(q, target), {}
+
+    def _td3_target(self, b):
+        """
+        Return the TD target y and the smoothed target action a~' (for tests).
+
+        a~' = clip(mu'(s', g) + clip(eps, -0.5, 0.5), -1, 1), eps ~ N(0, 0.2^2), with mu' the
+        target actor's mode; y = ``losses.td3_target`` of the two target critics at a~'.
+        """
+        with torch.no_grad():
+            mode = self.target_actor.mode(self.policy_obs(b['next_state'], b['goal']))
+            noise = torch.randn(mode.shape, dtype=mode.dtype, generator=self.generator)
+            noise = (TD3_TARGET_NOISE * noise).clamp(-TD3_NOISE_CLIP, TD3_NOISE_CLIP)
+            next_action = (mode + noise.to(mode.device)).clamp(-1.0, 1.0)
+            next_q = self.target_critic(b['next_state'], next_action, b['goal'])
+            return losses.td3_target(b['reward'], next_q, self.config.gamma), next_action
+
     def _critic_mc_regression(self, b):
         critic = self.critic
         predicted = critic.diagonal_logits(*critic.encode(b['state'], b['action'], b['goal']))
@@ -283,7 +379,7 @@ class Agent:
             return -quantities.expected_bin_distance(torch.softmax(diagonal, -1))
         raise AssertionError(name)
 
-    def _actor_step(self, b) -> dict[str, float]:
+    def _actor_sac(self, b) -> dict[str, float]:
         cfg = self.config
         goal = b['goal']
         # Random numbers from the CPU generator: CUDA and CPU runs draw the same ones.
@@ -307,3 +403,41 @@ class Agent:
             self.alpha_optimizer.step()
             metrics['alpha'] = float(alpha)
         return metrics
+
+    def _actor_deterministic(self, b) -> dict[str, float]:
+        """
+        TD3's actor step: maximise Q1(s, mu(s, g), g) with mu = tanh(mean), the mode.
+
+        The actor network is the Gaussian one of the other algorithms, so checkpoints,
+        evaluation and the policy node's numpy actor (which acts with the mode) read it
+        unchanged; its log_std head is not trained. The goals are the critic's (HER-mixed)
+        goals: the random goals of the SAC step are already HER's non-relabelled 20 %.
+        """
+        action = self.actor.mode(self.policy_obs(b['state'], b['goal']))
+        with frozen(self.critic):
+            q1 = self.critic.q1_value(b['state'], action, b['goal'])
+        actor_loss = losses.deterministic_actor_loss(q1)
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        norm = grad_norm(self.actor.parameters())
+        self.actor_optimizer.step()
+        return {'actor_loss': actor_loss.item(), 'actor_grad_norm': norm}
+
+    def _actor_supervised(self, b) -> dict[str, float]:
+        """
+        Fit the actor (GCSL): maximum likelihood of a_t given (s_t, g = a later state).
+
+        No goal swapping: a goal of another row would make a_t a wrong label. ``entropy`` is
+        a one-sample estimate of the policy's entropy (no gradient), for the logs.
+        """
+        mean, log_std = self.actor.distribution(self.policy_obs(b['state'], b['goal']))
+        actor_loss = losses.gcsl_loss(mean, log_std, b['action'])
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        norm = grad_norm(self.actor.parameters())
+        self.actor_optimizer.step()
+        with torch.no_grad():
+            noise = torch.randn(mean.shape, dtype=mean.dtype, generator=self.generator)
+            log_prob = squashed_gaussian(mean, log_std, noise.to(mean.device))[1]
+        return {'actor_loss': actor_loss.item(), 'actor_grad_norm': norm,
+                'entropy': -log_prob.mean().item()}

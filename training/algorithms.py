@@ -25,6 +25,23 @@ class Algorithm:
     # The algorithm whose critic loss and actor score this one reuses (dnce_tc: dnce's, plus
     # the regulariser); '' for itself.
     base: str = ''
+    # The critic's network: 'inner_product' (Alg. 2's sa- and g-encoders, ``bins`` logits),
+    # 'mlp' (one MLP Q(s, a, g) per twin, TD3's critic) or '' (none: GCSL).
+    critic: str = 'inner_product'
+    # How the actor learns: 'sac' (maximise the critic's score of a sampled action, minus
+    # alpha log pi), 'deterministic' (TD3: maximise Q1 at the policy mode tanh(mean)) or
+    # 'supervised' (GCSL: the likelihood of the replay's own actions).
+    actor: str = 'sac'
+    # Updates per actor step; targets (critic and actor) move on actor steps only (TD3's
+    # delayed policy updates). 1: every update.
+    policy_delay: int = 1
+    # Law of the relabelled future offset dt: 'geometric' (P(dt) ~ gamma^dt, the official
+    # contrastive RL code) or 'uniform' (every later step of the episode alike: HER's
+    # 'future' strategy, GCSL).
+    hindsight: str = 'geometric'
+    # The critic learns the sparse reward 1[s_{t+1} reaches g] by the task's success rule
+    # (``TaskSpec.goal_reached``), which needs goal positions: state tasks only.
+    success_reward: bool = False
 
     @property
     def family(self) -> str:
@@ -56,6 +73,14 @@ ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
               'act by the expected distance', distributional=True),
     Algorithm('ensemble', 'Last-layer ensemble (App. D.3): the distributional critic trained '
               'with the contrastive NCE loss in every bin', distributional=True),
+    Algorithm('td3_her', 'TD3 + HER (App. D.1, Fig. 6; Fujimoto et al. 2018, Andrychowicz et '
+              'al. 2017): twin MLP Q critics on the sparse success reward, EMA targets, '
+              'deterministic actor with delayed updates, HER future goals (ratio 0.8)',
+              temporal_difference=True, critic='mlp', actor='deterministic', policy_delay=2,
+              hindsight='uniform', success_reward=True),
+    Algorithm('gcsl', 'GCSL (App. D.1, Figs. 6-7; Ghosh et al. 2019): maximum likelihood of '
+              'the replay\'s action for a later state of its episode as the goal; no critic',
+              critic='', actor='supervised', hindsight='uniform'),
 )}
 
 
@@ -86,6 +111,13 @@ def validate_config(config) -> None:
         raise ValueError(f'algo {algo.name!r} mixes in the consistency loss with '
                          f'consistency_weight > 0 (e.g. 1.0), got {config.consistency_weight}; '
                          f"without it use algo 'dnce'")
+    if algo.success_reward:
+        from sim_bridge.tasks import SPECS  # the registry of specs: numpy only, no simulator
+        spec = SPECS.get(config.task)
+        if spec is not None and spec.is_image:
+            raise ValueError(f'algo {algo.name!r} rewards reaching the goal by the task\'s '
+                             f'success rule, which needs goal positions; {config.task} is an '
+                             f'image task (use {spec.vector_task}, or a reward-free algo)')
     if not 0.0 < config.tau <= 1.0:
         raise ValueError(f'tau must be in (0, 1], got {config.tau}')
     if config.alpha < 0:

@@ -2,7 +2,9 @@
 Calibration of a distributional critic's time-to-goal predictions (paper Figs. 5 and 13).
 
 Numpy in, plain Python / numpy out, and no torch at import, so that the reach forecast (a
-ROS node's helper) and the experiments share one implementation.
+ROS node's helper) and the experiments share one implementation: the measures (``reliability``
+and its ECE, ``offset_ece``, ``log_loss``, ``brier``, ``roc_auc``, ``ece_if_calibrated``) and
+the two fits that calibration maps are made of (``isotonic``, ``fit_logistic``).
 
 Bins are 0-based as in ``training.quantities``: bin ``k < h-1`` means "reached exactly
 ``k+1`` steps later" and the last bin ``h-1`` is the catch-all "``h`` or more steps later".
@@ -15,7 +17,8 @@ import pathlib
 import numpy as np
 
 __all__ = ['eq6_distribution', 'reliability', 'offset_ece', 'plot_reliability',
-           'geometric_prior']
+           'geometric_prior', 'log_loss', 'brier', 'roc_auc', 'ece_if_calibrated', 'isotonic',
+           'fit_logistic']
 
 
 def geometric_prior(bins: int, gamma: float) -> np.ndarray:
@@ -109,6 +112,145 @@ def reliability(predicted, observed, bins: int = 10) -> dict:
             'bin_confidence': confidence,
             'bin_frequency': frequency,
             'bin_count': count}
+
+
+def _outcomes(predicted, observed, name='predicted'):
+    p = np.asarray(predicted, dtype=np.float64).ravel()
+    y = np.asarray(observed).ravel().astype(np.float64)
+    if p.size == 0 or p.shape != y.shape:
+        raise ValueError(f'{name} has {p.size} values but observed has {y.size} (>= 1 each)')
+    if not np.all((y == 0) | (y == 1)):
+        raise ValueError('observed must hold 0/1 outcomes (or bools)')
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f'{name} must be finite')
+    return p, y
+
+
+def log_loss(predicted, observed, eps: float = 1e-6) -> float:
+    """Mean negative log likelihood of 0/1 outcomes under probabilities clipped to [eps, 1-eps]."""
+    p, y = _outcomes(predicted, observed)
+    p = np.clip(p, eps, 1.0 - eps)
+    return float(-np.mean(y * np.log(p) + (1.0 - y) * np.log1p(-p)))
+
+
+def brier(predicted, observed) -> float:
+    """Mean squared difference of probabilities and 0/1 outcomes."""
+    p, y = _outcomes(predicted, observed)
+    return float(np.mean((p - y) ** 2))
+
+
+def roc_auc(scores, observed) -> float:
+    """
+    Area under the ROC curve: P(score of a positive > score of a negative), ties counting half.
+
+    Any real scores (probabilities or not); NaN when only one class is present.
+    """
+    s, y = _outcomes(scores, observed, 'scores')
+    positives = int(y.sum())
+    negatives = y.size - positives
+    if positives == 0 or negatives == 0:
+        return float('nan')
+    order = np.argsort(s, kind='stable')
+    ranks = np.empty(s.size)
+    ranks[order] = np.arange(1, s.size + 1)
+    _, inverse, counts = np.unique(s, return_inverse=True, return_counts=True)
+    ranks = (np.bincount(inverse, weights=ranks) / counts)[inverse]  # ties: average rank
+    return float((ranks[y == 1].sum() - positives * (positives + 1) / 2)
+                 / (positives * negatives))
+
+
+def ece_if_calibrated(predicted, bins: int = 10, draws: int = 200, seed: int = 0) -> float:
+    """
+    Return the ECE that perfectly calibrated probabilities ``predicted`` show on average.
+
+    Outcomes drawn as Bernoulli(predicted), ``draws`` times: the sampling floor of
+    ``reliability``'s ECE for this many predictions spread like these (a few hundred goals
+    give an ECE of a few hundredths by chance alone).
+    """
+    p = np.asarray(predicted, dtype=np.float64).ravel()
+    rng = np.random.default_rng(seed)
+    return float(np.mean([reliability(p, rng.random(p.size) < p, bins)['ece']
+                          for _ in range(int(draws))]))
+
+
+def isotonic(x, y, weights=None, prior: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Non-decreasing fit of 0/1 (or fractional) ``y`` on ``x``: knots (x, rate) of the blocks.
+
+    Pool-adjacent-violators over the pairs sorted by ``x``; each pooled block gives one knot
+    at its (weighted) mean ``x`` with its rate shrunk by ``prior`` pseudo-counts (``prior``/2
+    successes and failures), so that a small block of only successes (or failures) does not
+    claim exactly 1 (or 0). Evaluate with ``np.interp(x, *knots)`` (flat beyond the ends).
+    """
+    x = np.asarray(x, dtype=np.float64).ravel()
+    y = np.asarray(y, dtype=np.float64).ravel()
+    w = np.ones_like(x) if weights is None else np.asarray(weights, np.float64).ravel()
+    if x.size < 1 or x.shape != y.shape or w.shape != x.shape:
+        raise ValueError(f'isotonic needs as many x, y (and weights) values, >= 1 '
+                         f'(got {x.size}, {y.size}, {w.size})')
+    if not (np.all(np.isfinite(x)) and np.all((y >= 0) & (y <= 1)) and np.all(w > 0)):
+        raise ValueError('isotonic needs finite x, outcomes in [0, 1] and positive weights')
+    order = np.argsort(x, kind='stable')
+    blocks = []  # [sum_wy, sum_w, sum_wx]
+    for xi, yi, wi in zip(x[order], y[order], w[order]):
+        blocks.append([wi * yi, wi, wi * xi])
+        # Pool while the previous block's rate is not below this one's.
+        while len(blocks) > 1 and (blocks[-2][0] * blocks[-1][1]
+                                   >= blocks[-1][0] * blocks[-2][1]):
+            s, n, sx = blocks.pop()
+            blocks[-1][0] += s
+            blocks[-1][1] += n
+            blocks[-1][2] += sx
+    knots_x = np.array([sx / n for _, n, sx in blocks])
+    knots_y = np.array([(s + prior / 2) / (n + prior) for s, n, _ in blocks])
+    return knots_x, np.maximum.accumulate(knots_y)  # shrinkage can break ties' order
+
+
+def fit_logistic(X, y, l2: float = 1e-3, signs=None, weights=None,
+                 iterations: int = 100) -> tuple[np.ndarray, float]:
+    """
+    Ridge-regularised logistic regression P(y = 1) = sigmoid(X w + b), sign-constrained.
+
+    ``X`` (N, F) should be standardised (the penalty ``l2`` x N x |w|^2 / 2 treats the
+    columns alike; the intercept is not penalised). ``signs`` (F,) of +1 / -1 / 0 asks for
+    w_f >= 0 / <= 0 / either: a coefficient that comes out with the wrong sign is fixed at 0
+    and the rest refitted (an active set), so the fit is monotone in those features. Newton's
+    method; returns (w, b).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64).ravel()
+    if X.ndim != 2 or X.shape[0] != y.size or y.size < 1:
+        raise ValueError(f'fit_logistic needs X (N, F) and N outcomes, got {X.shape} and '
+                         f'{y.size}')
+    if not (np.all(np.isfinite(X)) and np.all((y >= 0) & (y <= 1))):
+        raise ValueError('fit_logistic needs finite features and outcomes in [0, 1]')
+    n, f = X.shape
+    w8 = np.ones(n) if weights is None else np.asarray(weights, np.float64).ravel()
+    signs = np.zeros(f) if signs is None else np.asarray(signs, np.float64).ravel()
+    if signs.shape != (f,) or not np.all(np.isin(signs, (-1, 0, 1))):
+        raise ValueError(f'signs must hold {f} values of -1, 0 or +1')
+    if l2 <= 0:
+        raise ValueError('l2 must be > 0 (the fit is regularised)')
+    active = np.ones(f, dtype=bool)
+    while True:
+        Z = np.c_[np.ones(n), X[:, active]]
+        penalty = l2 * w8.sum() * np.eye(Z.shape[1])
+        penalty[0, 0] = 1e-9 * w8.sum()  # the intercept: only enough to keep H invertible
+        theta = np.zeros(Z.shape[1])
+        for _ in range(iterations):
+            p = 1.0 / (1.0 + np.exp(-np.clip(Z @ theta, -50, 50)))
+            grad = Z.T @ (w8 * (p - y)) + penalty @ theta
+            hess = (Z * (w8 * p * (1 - p))[:, None]).T @ Z + penalty
+            step = np.linalg.solve(hess, grad)
+            theta -= step
+            if np.max(np.abs(step)) < 1e-10:
+                break
+        coef = np.zeros(f)
+        coef[active] = theta[1:]
+        wrong = active & (coef * signs < 0)
+        if not wrong.any():
+            return coef, float(theta[0])
+        active &= ~wrong
 
 
 def offset_ece(distributions, true_offsets, bins: int = 10) -> dict:

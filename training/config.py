@@ -55,7 +55,8 @@ class TrainConfig:
     algo: str = setting(
         'dnce', 'Algorithm: dnce | dnce_tc (multi-step consistency, Eq. 18) | dnce_tc1 '
         '(1-step, Eq. 14) | cnce | c_learning | mc_regression | distance_classifier | '
-        'ensemble (training/algorithms.py, which validates the name).')
+        'ensemble | td3_her | gcsl (App. D.1 baselines) (training/algorithms.py, which '
+        'validates the name).')
     seed: int = setting(0, 'Seed of networks, replay sampling and envs.', low=0)
     total_env_steps: int = setting(100_000, 'Total environment steps.', low=1, flag='--steps',
                                    ros=False)

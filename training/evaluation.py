@@ -8,7 +8,13 @@ import numpy as np
 
 def evaluate(env, act: Callable[[np.ndarray], np.ndarray], episodes: int,
              seed: int) -> dict[str, float]:
-    """Run ``episodes`` full episodes; ``act`` maps a batch of observations to actions."""
+    """
+    Run ``episodes`` full episodes; ``act`` maps a batch of observations to actions.
+
+    Episodes run their whole length whether or not they succeed (``end_on_success`` false),
+    so the final distance is where the policy settles: its precision, which the 5 cm success
+    radius does not show. Reported as mean, median and 90th percentile over the episodes.
+    """
     successes, steps_to_goal, final_distance = [], [], []
     for episode in range(episodes):
         obs, info = env.reset(seed=seed + episode)
@@ -26,4 +32,6 @@ def evaluate(env, act: Callable[[np.ndarray], np.ndarray], episodes: int,
         final_distance.append(env.goal_distance())
     return {'success': float(np.mean(successes)),
             'steps_to_goal': float(np.mean(steps_to_goal)) if steps_to_goal else float('nan'),
-            'final_distance': float(np.mean(final_distance))}
+            'final_distance': float(np.mean(final_distance)),
+            'final_distance_median': float(np.median(final_distance)),
+            'final_distance_p90': float(np.percentile(final_distance, 90))}

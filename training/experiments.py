@@ -131,6 +131,46 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                'actor and critic losses and gradient norms of CNCE and DNCE stay stable',
                _cells([('fetch_reach', ())], ('cnce', 'dnce'), REDUCED),
                steps=8000, paper_steps=1_000_000, measure='optimisation', reduced=True),
+    # The manipulation figures: Table 1 as it stands (1e4 random steps, one update per
+    # step). ``steps`` is the least budget at which the issue's claims can be judged; even that
+    # is hours of a GPU per cell, so on a 2-core machine these run as resumable segments.
+    Experiment('fig3', 'Fig. 3',
+               'fetch_push, sawyer_push: DNCE succeeds where the MC distance methods '
+               '(mc_regression, distance_classifier) fail',
+               _cells([('fetch_push', ()), ('sawyer_push', ())],
+                      ('dnce', 'mc_regression', 'distance_classifier'), {}),
+               steps=200_000, paper_steps=1_000_000, measure='success'),
+    Experiment('fig4', 'Fig. 4',
+               'DNCE beats CNCE and C-learning on fetch_push, sawyer_push, sawyer_bin; '
+               'consistency reaches 60 % on fetch_push 2.8e5 steps sooner and adds +16 % / '
+               '+13 % asymptotic success on sawyer_push / sawyer_bin',
+               _cells([('fetch_push', ()), ('sawyer_push', ()), ('sawyer_bin', ())],
+                      ('dnce', 'dnce_tc', 'cnce', 'c_learning'), {}),
+               steps=500_000, paper_steps=1_000_000, measure='success'),
+    Experiment('fig6', 'Fig. 6 (App. D.1)',
+               'DNCE beats TD3+HER on all but the easiest task (fetch_reach)',
+               _cells([(t, ()) for t in ('fetch_reach', 'fetch_push', 'sawyer_push',
+                                         'sawyer_bin')], ('dnce', 'td3_her'), {}),
+               steps=500_000, paper_steps=1_000_000, measure='success'),
+    Experiment('fig7', 'Fig. 7 (App. D.1)',
+               'DNCE beats goal-conditioned supervised learning (GCSL) on most tasks',
+               _cells([(t, ()) for t in ('fetch_reach', 'fetch_push', 'sawyer_push',
+                                         'sawyer_bin')], ('dnce', 'gcsl'), {}),
+               steps=500_000, paper_steps=1_000_000, measure='success'),
+    Experiment('fig9', 'Fig. 9',
+               'fetch_push: the last-layer ensemble is +10 % over CNCE, DNCE +7 % over the '
+               'ensemble, DNCE + consistency +15 % over the ensemble',
+               _cells([('fetch_push', ())], ('cnce', 'ensemble', 'dnce', 'dnce_tc'), {}),
+               steps=500_000, paper_steps=1_000_000, measure='success'),
+    Experiment('fig11', 'Fig. 11',
+               '1-step consistency (Eq. 14) does not help, multi-step (Eq. 18) does',
+               _cells([('fetch_push', ()), ('sawyer_push', ())],
+                      ('dnce', 'dnce_tc1', 'dnce_tc'), {}),
+               steps=500_000, paper_steps=1_000_000, measure='success'),
+    Experiment('fig12', 'Fig. 12',
+               'sawyer_push: 11, 21, 51 or 101 bins perform alike',
+               tuple(Cell('sawyer_push', 'dnce', (), (('bins', h),)) for h in (11, 21, 51, 101)),
+               steps=200_000, paper_steps=1_000_000, measure='success'),
     Experiment('offsets', 'ours (beyond the paper)',
                "Eq. 6 / Eq. 12 with the replay's truncated offset law instead of Geom(gamma): "
                'calibration (ECE), catch-all share of labels and of Q, Q ranking',
@@ -316,27 +356,73 @@ class NotTrained(RuntimeError):
     """With ``train=False``: the run has not finished training."""
 
 
+def batches(cell: Cell, seeds: list[int]) -> bool:
+    """Whether ``cell``'s seeds train side by side (``training.seed_batch``)."""
+    from sim_bridge import tasks
+    from training import seed_batch
+    config = run_config(cell, seeds[0], 1)
+    return seed_batch.unsupported_reason(config, tasks.get_spec(config.task)) is None
+
+
+def _segment(directory: Path) -> int:
+    """Env steps of a run's last checkpoint (0: none): runs batched together share it."""
+    from training import checkpoint
+    path = directory / 'checkpoint.safetensors'
+    if not path.exists():
+        return 0
+    return int(checkpoint.read_numpy(path)[1].get('counters', {}).get('env_steps', 0))
+
+
+def train_cell(root: Path, cell: Cell, seeds: list[int], steps: int,
+               device: str | None = None) -> None:
+    """
+    Train (or resume) the unfinished runs of ``cell`` for ``seeds``.
+
+    Runs resumed from the same segment train in one process with batched updates, each into
+    its own directory exactly as alone; a run another process holds raises RunBusy.
+    """
+    from training.trainer import train_runs
+    groups: dict[int, list[int]] = {}
+    for seed in seeds:
+        directory = run_dir(root, cell, seed, steps)
+        if not (directory / 'summary.json').exists():
+            groups.setdefault(_segment(directory), []).append(seed)
+    for segment, group in groups.items():
+        with contextlib.ExitStack() as locks:
+            dirs, configs = [], []
+            for seed in group:
+                directory = run_dir(root, cell, seed, steps)
+                directory.mkdir(parents=True, exist_ok=True)
+                locks.enter_context(_run_lock(directory))
+                if (directory / 'summary.json').exists():
+                    continue  # finished by another process meanwhile
+                config = run_config(cell, seed, steps)
+                (directory / 'config.json').write_text(json.dumps(config.to_dict(), indent=1))
+                dirs.append(directory)
+                configs.append(config)
+            if configs:
+                train_runs(configs, dirs, resume=segment > 0, device=device, progress=False)
+
+
 def run_one(root: str, exp_name: str, measure: str, cell: Cell, seed: int, steps: int,
-            device: str | None = None, train_missing: bool = True) -> dict:
+            device: str | None = None, train_missing: bool = True,
+            batch_seeds: tuple[int, ...] = ()) -> dict:
     """
     Train (or resume, or skip) one run, then measure it; returns the measures.
 
-    Takes the measure's name rather than looking the experiment up, so a Ray worker needs
-    nothing but these arguments.
+    ``batch_seeds``: other seeds of the cell to train with this one when the algorithm
+    batches. Takes the measure's name rather than looking the experiment up, so a Ray worker
+    needs nothing but these arguments.
     """
-    from training.trainer import train
     directory = run_dir(Path(root), cell, seed, steps)
     config = run_config(cell, seed, steps)
     started = time.perf_counter()
     if not (directory / 'summary.json').exists():
         if not train_missing:
             raise NotTrained(str(directory))
-        directory.mkdir(parents=True, exist_ok=True)
-        with _run_lock(directory):
-            if not (directory / 'summary.json').exists():
-                resume = (directory / 'checkpoint.safetensors').exists()
-                (directory / 'config.json').write_text(json.dumps(config.to_dict(), indent=1))
-                train(config, directory, resume=resume, device=device, progress=False)
+        together = [seed] + [s for s in batch_seeds if s != seed]
+        train_cell(Path(root), cell, together if batches(cell, together) else [seed], steps,
+                   device)
     measure_file = Path(root) / exp_name / 'measures' / f'{directory.parent.name}-seed{seed}.json'
     if measure_file.exists():
         return json.loads(measure_file.read_text())
@@ -387,8 +473,9 @@ def _run_lock(directory: Path):
 
 def _run_batch(root: str, exp_name: str, measure: str, cell: Cell, seeds: list[int],
                steps: int, device: str | None) -> list[dict]:
-    # One cell's seeds one after another (the trainer has no seed-batched API yet).
-    return [run_one(root, exp_name, measure, cell, seed, steps, device) for seed in seeds]
+    # One cell's seeds: batched where the algorithm allows, else one after another.
+    return [run_one(root, exp_name, measure, cell, seed, steps, device,
+                    batch_seeds=tuple(seeds)) for seed in seeds]
 
 
 def check_ray_address(address: str, timeout: float = 3.0) -> None:
@@ -444,7 +531,7 @@ def run_grid(exp: Experiment, root: str | Path, seeds: list[int] | None = None,
                 bar.set_postfix_str(f'{cell.task} {cell.variant_label} {cell.algo} seed {seed}')
                 try:
                     record = run_one(str(root), exp.name, exp.measure, cell, seed, steps,
-                                     device, train_missing)
+                                     device, train_missing, batch_seeds=tuple(seeds))
                 except NotTrained:
                     bar.update(1)
                     continue
@@ -567,8 +654,7 @@ def load_agent(directory: Path, config):
     from training.agent import Agent
     tensors, _ = checkpoint.read(Path(directory) / 'checkpoint.safetensors')
     agent = Agent(tasks.get_spec(config.task), config, torch.device('cpu'))
-    modules = {'actor': agent.actor, 'critic': agent.critic, **agent.extra_modules()}
-    checkpoint.load_into(tensors, modules)
+    checkpoint.load_into(tensors, agent.modules_to_save())
     return agent
 
 
@@ -894,21 +980,29 @@ def _curves(runs, key='eval_success'):
 
 
 def figures_success(exp, out, records, root, steps) -> list[str]:
-    """Learning curves (Figs. 3, 4, 10 form): success vs env steps, mean and 95 % CI."""
+    """Plot learning curves (Figs. 3, 4, 10 form): success vs env steps, mean and 95 % CI."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 4))
+    panels = list(dict.fromkeys((c.task, c.variant) for c in records))
+    fig, axes = plt.subplots(1, max(len(panels), 1), figsize=(6 * max(len(panels), 1), 4),
+                             squeeze=False)
     for cell, runs in records.items():
         x, mean, half = _curves(runs)
         if not x:
             continue
+        ax = axes[0][panels.index((cell.task, cell.variant))]
         mean, half = np.array(mean), np.array(half)
-        ax.plot(x, mean, label=f'{cell.algo} ({len(runs)} seeds)')
+        changed = ','.join(f'{k}={v}' for k, v in cell.overrides
+                           if k not in REDUCED and k not in TOY)
+        ax.plot(x, mean, label=f'{cell.algo}{" " + changed if changed else ""} '
+                f'({len(runs)} seeds)')
         ax.fill_between(x, mean - half, mean + half, alpha=0.2)
-    ax.set_xlabel('environment steps')
-    ax.set_ylabel('success rate')
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title(f'{exp.name}: {exp.cells[0].task}')
-    ax.legend(fontsize=7)
+    for ax, (task, variant) in zip(axes[0], panels):
+        ax.set_xlabel('environment steps')
+        ax.set_ylabel('success rate')
+        ax.set_ylim(-0.02, 1.02)
+        label = ','.join(f'{k}={v}' for k, v in variant)
+        ax.set_title(f'{exp.name}: {task}{" " + label if label else ""}')
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / f'{exp.name}.png', dpi=100)
     plt.close(fig)

@@ -230,8 +230,7 @@ class LearnerCore:
         return self.agent.modules_to_save()
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {'actor': self.agent.actor_optimizer, 'critic': self.agent.critic_optimizer,
-                **self.agent.extra_optimizers()}
+        return self.agent.optimizers()
 
     def _resume(self) -> None:
         path = self.out_dir / CHECKPOINT

@@ -2,9 +2,13 @@
 Every algorithm's losses, one function each, written against the paper's equations.
 
 Conventions: ``logits`` are sigmoid (or softmax) logits; a loss is a scalar mean over the
-batch; nothing here samples or touches a network, so each loss can be checked by hand.
+batch; nothing here samples or touches a network, so each loss can be checked by hand. The
+two baselines of App. D.1 that are not contrastive: TD3 + HER (``td3_target``,
+``td3_her_critic_loss``, ``deterministic_actor_loss``) and GCSL (``gcsl_loss``).
 """
 from __future__ import annotations
+
+import math
 
 import torch
 from torch.nn import functional as F
@@ -114,6 +118,67 @@ def mc_regression_loss(predicted_steps: torch.Tensor, offset: torch.Tensor) -> t
 def distance_classifier_loss(logits: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
     """Sec. 4.3: categorical cross-entropy of the (B, h) softmax over bins at the true bin."""
     return F.cross_entropy(logits, bins)
+
+
+def td3_target(reward: torch.Tensor, next_q: torch.Tensor, gamma: float) -> torch.Tensor:
+    """
+    TD3's clipped double-Q target (Fujimoto et al. 2018) for the sparse HER reward.
+
+    ``reward`` (B,) is r = 1[s_{t+1} reaches g] (the task's success rule); ``next_q`` (B, 2)
+    the two target critics at (s_{t+1}, a~', g), a~' the smoothed target action (the caller
+    draws it). y = r + gamma * min(Q1', Q2'), clipped to [0, 1 / (1 - gamma)], the range of
+    the true values (HER's clip_return, Andrychowicz et al. 2017, for rewards in {0, 1}).
+
+    No terminal mask (1 - done): as in C-learning, whose target bootstraps from every
+    s_{t+1}, reaching the goal does not end an episode (``GoalTask.step`` never terminates)
+    and the time limit is a truncation, not a terminal state. So
+    Q(s, a, g) = sum_{k>=1} gamma^(k-1) P(s_{t+k} reaches g): the discounted time spent at
+    the goal, 1 / (1 - gamma) times C-learning's occupancy of the goal's success region.
+    """
+    target = reward + gamma * next_q.min(-1).values
+    return target.clamp(0.0, 1.0 / (1.0 - gamma)).detach()
+
+
+def td3_her_critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """
+    TD3's critic loss: the squared TD errors of both twins, each averaged over the batch.
+
+    ``q`` (B, 2) are Q1, Q2(s_t, a_t, g), ``target`` (B,) is ``td3_target`` (no gradient):
+    mean (Q1 - y)^2 + mean (Q2 - y)^2, as the reference TD3 code sums the two MSEs.
+    """
+    return ((q - target.detach()[:, None]) ** 2).mean(0).sum()
+
+
+def deterministic_actor_loss(q1: torch.Tensor) -> torch.Tensor:
+    """TD3's actor loss: -mean Q1(s, mu(s, g), g), ``q1`` (B,) at the policy's own action."""
+    return -q1.mean()
+
+
+GCSL_ACTION_EPS = 1e-6
+
+
+def gcsl_loss(mean: torch.Tensor, log_std: torch.Tensor, action: torch.Tensor,
+              eps: float = GCSL_ACTION_EPS) -> torch.Tensor:
+    """
+    Return the loss of GCSL (Ghosh et al. 2019): -mean log pi(a_t | s_t, g) of the replay.
+
+    pi is the tanh-squashed Gaussian of ``TanhGaussianActor`` (``mean``, ``log_std`` (B, A)
+    before the tanh), so with u = atanh(a):
+
+        log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log(1 - a_i^2)]
+
+    (change of variables a = tanh(u), da/du = 1 - tanh(u)^2). Stored actions can be exactly
+    +-1 (a float32 tanh saturates for |u| > ~9; exploration noise is clipped to the box), where
+    atanh is infinite, so ``action`` is first clipped to [-1 + eps, 1 - eps]: |u| <= 7.25 for
+    eps = 1e-6. The Jacobian term has no parameter in it (it leaves the gradient alone) but is
+    kept so that the value is the exact negative log-likelihood of the clipped action.
+    """
+    a = action.clamp(-1.0 + eps, 1.0 - eps)
+    u = torch.atanh(a)
+    gauss = (-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std
+             - 0.5 * math.log(2 * math.pi)).sum(-1)
+    log_det = torch.log1p(-a * a).sum(-1)
+    return -(gauss - log_det).mean()
 
 
 def goal_conditioned_actor_loss(score: torch.Tensor, log_prob: torch.Tensor,

@@ -156,6 +156,30 @@ class TwinCritic(nn.Module):
                             for q in (self.q1, self.q2)], -1)
 
 
+class TwinQ(nn.Module):
+    """
+    TD3's twin critics Q1, Q2(s, a, g) (Fujimoto et al. 2018): two independent MLPs.
+
+    Each reads [state, goal, action], the goal-conditioned critic input of HER (Andrychowicz
+    et al. 2017), and gives one value; ``forward`` stacks the twins last, (B, 2). State tasks
+    only (TD3 + HER's reward needs goal positions, ``Algorithm.success_reward``).
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, goal_dim: int,
+                 hidden: tuple[int, ...] = (256, 256)):
+        super().__init__()
+        self.q1 = mlp(state_dim + goal_dim + action_dim, hidden, 1)
+        self.q2 = mlp(state_dim + goal_dim + action_dim, hidden, 1)
+
+    def forward(self, state, action, goal) -> torch.Tensor:
+        x = torch.cat([state, goal, action], dim=-1)
+        return torch.cat([self.q1(x), self.q2(x)], dim=-1)
+
+    def q1_value(self, state, action, goal) -> torch.Tensor:
+        """(B,): Q1 alone, what TD3's actor maximises."""
+        return self.q1(torch.cat([state, goal, action], dim=-1))[..., 0]
+
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 

@@ -18,6 +18,33 @@ def sample_future_offsets(max_offset: np.ndarray, gamma: float,
     return np.clip(np.ceil(m), 1, n).astype(np.int64)
 
 
+def sample_uniform_offsets(max_offset: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """
+    Offsets dt uniform on {1..max_offset}: HER's 'future' strategy and GCSL's relabelling.
+
+    Every later state of the episode is as likely a goal as any other (Andrychowicz et al.
+    2017 draw the future index uniformly from t+1..T; Ghosh et al. 2019 relabel with any
+    state reached later in the trajectory). One ``rng.random`` draw per row, like the
+    geometric law, so the two use the stream alike.
+    """
+    n = np.asarray(max_offset, dtype=np.int64)
+    dt = 1 + np.floor(rng.random(n.shape) * n).astype(np.int64)
+    return np.minimum(dt, n)  # guards the (measure-zero) u -> 1 case
+
+
+HINDSIGHT = ('geometric', 'uniform')
+
+
+def sample_offsets(max_offset: np.ndarray, gamma: float, rng: np.random.Generator,
+                   hindsight: str = 'geometric') -> np.ndarray:
+    """Relabelled offsets by the law ``hindsight`` names (``Algorithm.hindsight``)."""
+    if hindsight == 'geometric':
+        return sample_future_offsets(max_offset, gamma, rng)
+    if hindsight == 'uniform':
+        return sample_uniform_offsets(max_offset, rng)
+    raise ValueError(f'hindsight must be one of {", ".join(HINDSIGHT)}, got {hindsight!r}')
+
+
 class EpisodeReplay:
     """
     A ring of whole episodes in flat arrays; the oldest episodes are evicted first.
@@ -70,11 +97,13 @@ class EpisodeReplay:
         self._write = end
 
     def sample(self, batch_size: int, gamma: float, rng: np.random.Generator,
-               with_intermediate: bool = False) -> dict[str, np.ndarray]:
+               with_intermediate: bool = False,
+               hindsight: str = 'geometric') -> dict[str, np.ndarray]:
         """
         Transitions from distinct episodes (when there are enough) with future-state goals.
 
-        Returns ``state``, ``action``, ``future_state`` and ``offset`` (dt >= 1). With
+        Returns ``state``, ``action``, ``future_state`` and ``offset`` (dt >= 1; geometric,
+        or with ``hindsight='uniform'`` uniform on the rest of the episode). With
         ``with_intermediate`` it also returns ``(mid_state, mid_action, mid_offset)`` at a step
         k uniform in {1..dt-1} (rows with dt = 1 get k = 0 and ``mid_valid`` False), for the
         multi-step consistency loss of App. C.1.
@@ -85,7 +114,7 @@ class EpisodeReplay:
         episodes = rng.choice(n, size=batch_size, replace=n < batch_size)
         start, steps = self.episode_start[episodes], self.episode_steps[episodes]
         t = rng.integers(0, steps)
-        offset = sample_future_offsets(steps - t, gamma, rng)
+        offset = sample_offsets(steps - t, gamma, rng, hindsight)
         now = start + t
         batch = {
             'state': self.states[now],

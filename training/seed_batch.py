@@ -27,6 +27,7 @@ import warnings
 import torch
 from torch.nn import functional as F
 
+from sim_bridge import tasks
 from training import losses, quantities
 from training.networks import LOG_STD_MAX, LOG_STD_MIN, squashed_gaussian
 
@@ -50,6 +51,32 @@ def check_seeds(seeds) -> list[int]:
     if negative:
         raise ValueError(f'seeds must be >= 0, got {negative}')
     return seeds
+
+
+def check_tasks(names) -> list[str]:
+    """
+    Return the task names as a list, or raise ValueError naming what keeps them apart.
+
+    Agents of different tasks share one batched update when their networks have the same
+    shapes (observation and action sizes) and their episodes the same length: the seeds of a
+    batch collect in lockstep. sawyer_push and sawyer_bin are such a pair.
+    """
+    names = [str(n) for n in names]
+    if not names:
+        raise ValueError('--tasks needs at least one task')
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise ValueError(f'--tasks lists {", ".join(duplicates)} more than once')
+    specs = [tasks.get_spec(n) for n in names]
+    first = specs[0]
+    for spec in specs[1:]:
+        for what in ('obs_dim', 'action_dim', 'episode_steps', 'is_image'):
+            if getattr(spec, what) != getattr(first, what):
+                raise ValueError(
+                    f'tasks {first.name} and {spec.name} cannot train in one batch: {what} '
+                    f'{getattr(first, what)} vs {getattr(spec, what)} (batched tasks need '
+                    f'the same observation and action sizes and episode length)')
+    return names
 
 
 def bf16_supported(device: torch.device) -> bool:
@@ -309,7 +336,9 @@ class SeedBatch:
         out = {}
         for key in ('state', 'action', 'offset'):
             out[key] = torch.as_tensor(np.stack([b[key] for b in batches]), device=self.device)
-        goal = np.stack([self.spec.goal_from_state(b['future_state']) for b in batches])
+        # Each agent's own task maps states to goals (batched tasks differ in the goal half).
+        goal = np.stack([a.spec.goal_from_state(b['future_state'])
+                         for a, b in zip(self.agents, batches)])
         out['goal'] = torch.as_tensor(goal, dtype=torch.float32, device=self.device)
         out['state'] = out['state'].float()
         out['action'] = out['action'].float()

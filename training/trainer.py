@@ -9,7 +9,9 @@ per evaluation), plus ``success.png`` and ``summary.json`` written here.
 ``train_seeds`` trains K seeds in one process: each has its own networks, optimizer state,
 replay, envs and random streams and writes ``OUT/seed_<k>/`` exactly as ``train`` writes a
 single run; their updates are batched into shared kernels (``training.seed_batch``) where the
-algorithm allows, so seed k of a batched run follows the single run of seed k.
+algorithm allows, so seed k of a batched run follows the single run of seed k. ``train_tasks``
+batches the same way across tasks of one shape (sawyer_push and sawyer_bin), into
+``OUT/<task>/seed_<k>/``.
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ from training.agent import pick_device
 from training.config import TrainConfig
 from training.learner_core import CSV_FIELDS, LearnerCore, NonFiniteLoss
 
-__all__ = ['CSV_FIELDS', 'NonFiniteLoss', 'train', 'train_seeds']
+__all__ = ['CSV_FIELDS', 'NonFiniteLoss', 'train', 'train_runs', 'train_seeds', 'train_tasks']
 
 
 def _plot(out_dir: Path, rows: list[dict]) -> None:
@@ -128,6 +130,49 @@ def train_seeds(config: TrainConfig, seeds, out_dir: str | Path, resume: bool = 
     return summary
 
 
+def train_tasks(config: TrainConfig, task_names, seeds, out_dir: str | Path,
+                resume: bool = False, device: str | None = None, progress: bool = True) -> dict:
+    """
+    Train ``config`` on every task x seed in one process, into ``OUT/<task>/seed_<k>/``.
+
+    The tasks must share observation and action sizes and episode length
+    (``seed_batch.check_tasks``); each run is then exactly the single run of its task and
+    seed, only its updates are batched with the others'.
+    """
+    task_names = seed_batch.check_tasks(task_names)
+    seeds = seed_batch.check_seeds(seeds)
+    dev = pick_device(device)
+    seed_batch.check_memory(config, tasks.get_spec(task_names[0]),
+                            len(seeds) * len(task_names), dev)
+    pairs = [(t, s) for t in task_names for s in seeds]
+    configs = [dataclasses.replace(config, task=t, seed=s) for t, s in pairs]
+    for c in configs:
+        c.validate()
+    dirs = [seed_dir(Path(out_dir) / t, s) for t, s in pairs]
+    start = time.perf_counter()
+    runs = _train(configs, dirs, resume, device, progress)
+    summary = {'tasks': task_names, 'seeds': seeds, 'algo': config.algo,
+               'wall_s': round(time.perf_counter() - start, 1),
+               'final_success': {f'{t}/seed_{s}': r['final_success']
+                                 for (t, s), r in zip(pairs, runs)},
+               'batched': runs[0]['batched'], 'precision': runs[0]['precision'], 'runs': runs}
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    (Path(out_dir) / 'summary.json').write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def train_runs(configs: list[TrainConfig], out_dirs, resume: bool = False,
+               device: str | None = None, progress: bool = True) -> list[dict]:
+    """
+    Train these runs in one process, each into its own directory.
+
+    Updates are batched where the algorithm allows; the runs must be at the same env step
+    (all fresh, or all resumed from checkpoints of one segment). What ``dnce experiment``
+    uses for a cell's seeds.
+    """
+    return _train(list(configs), [Path(d) for d in out_dirs], resume, device, progress)
+
+
 def _engine(runs: list[_SeedRun], precision: str):
     """Return the batched update of these seeds, or None: each agent updates on its own."""
     config, spec = runs[0].config, runs[0].spec
@@ -153,7 +198,8 @@ def _train(configs: list[TrainConfig], out_dirs: list[Path], resume: bool, devic
     update_credit = 0.0
     every = config.eval_every
     next_eval = (lead['env_steps'] // every + 1) * every
-    label = f'{config.algo} {config.task}' + (f' x{len(runs)} seeds' if len(runs) > 1 else '')
+    names = sorted({c.task for c in configs}, key=[c.task for c in configs].index)
+    label = f'{config.algo} {"+".join(names)}' + (f' x{len(runs)} runs' if len(runs) > 1 else '')
     bar = tqdm(total=config.total_env_steps, initial=lead['env_steps'], disable=not progress,
                unit='step', desc=label, mininterval=2.0)
     while lead['env_steps'] < config.total_env_steps:

@@ -12,16 +12,18 @@ k is uniform on {1, ..., min(H, max_step + 1) - 1}: k < H as the paper requires,
 (``max_step``) because the catch-all's consistency identity needs k <= h-1 (see
 ``quantities``). ``max_step=1`` gives the 1-step objective (Eq. 14). Rows with H = 1 have no
 intermediate step: k = 0 and ``mid_valid`` False. a_{t+k} always exists, since t+k < t+H <= T.
+``hindsight`` is the law of H, as in ``EpisodeReplay.sample`` ('uniform' for TD3 + HER).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from training.replay import EpisodeReplay, sample_future_offsets
+from training.replay import EpisodeReplay, sample_offsets
 
 
 def sample_with_steps(replay: EpisodeReplay, batch_size: int, gamma: float,
-                      rng: np.random.Generator, max_step: int) -> dict[str, np.ndarray]:
+                      rng: np.random.Generator, max_step: int,
+                      hindsight: str = 'geometric') -> dict[str, np.ndarray]:
     if replay.num_episodes == 0:
         raise ValueError('cannot sample from an empty replay buffer')
     if max_step < 1:
@@ -30,7 +32,7 @@ def sample_with_steps(replay: EpisodeReplay, batch_size: int, gamma: float,
     episodes = rng.choice(n, size=batch_size, replace=n < batch_size)
     start, steps = replay.episode_start[episodes], replay.episode_steps[episodes]
     t = rng.integers(0, steps)
-    offset = sample_future_offsets(steps - t, gamma, rng)
+    offset = sample_offsets(steps - t, gamma, rng, hindsight)
     now = start + t
     choices = np.minimum(offset - 1, max_step)  # how many k are allowed: 1..choices
     mid = np.where(choices >= 1, 1 + np.floor(rng.random(batch_size) * choices), 0)

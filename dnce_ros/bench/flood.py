@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from dnce_ros.bench.soak import process_sample
+from dnce_ros.orchestration.logs import read_log
 from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
 
 POLICY_NS, SIM_NS = '/flood_policy', '/flood_sim'
@@ -165,9 +166,11 @@ class RoundTrips:
 
 
 def _lines(path: Path | None) -> int:
+    if path is None:
+        return 0
     try:
-        return sum(1 for _ in open(path, errors='replace'))
-    except (OSError, TypeError):
+        return read_log(path).count('\n')  # with the files it rolled into
+    except OSError:
         return 0
 
 

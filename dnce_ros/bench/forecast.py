@@ -9,7 +9,8 @@ calibration map was fitted on:
   (state, goal) pairs drawn from the rollouts as the relabelling draws them (a step t, then a
   future offset with P(dt) ~ gamma^dt within the episode; the true offset is dt);
 - the calibration of P(reach) at goal onset (``reliability``, 10 bins) against success within
-  the episode;
+  the episode, with its sampling floor (``ece_if_calibrated``), log loss and AUC, on the box
+  goals and on as many goals drawn as sim_bridge draws them (``*_env_goals``);
 - the Spearman correlation of the expected steps at goal onset with the steps to success,
   over the reached goals;
 - the flagging rates of ``min_reach_probability``;
@@ -24,10 +25,18 @@ import time
 
 import numpy as np
 
-from dnce_ros.control.forecast import (CalibrationMap, ReachForecaster, calibration_path,
-                                       load_forecaster)
+from dnce_ros.control.forecast import (DEFAULT_FEATURES, CalibrationMap, ReachForecaster,
+                                       calibration_path, load_forecaster)
 from dnce_ros.control.policy import default_checkpoint, load_actor
 from training import calibration
+
+
+GOAL_SOURCES = {
+    'env': "the task's own goal sampler, as sim_bridge's sample_goals draws them (the maze: "
+           "uniform in its free cells)",
+    'box': 'uniform in the goal box of the README (the maze: walls included), as a user may '
+           'command them',
+}
 
 
 @dataclasses.dataclass
@@ -39,6 +48,7 @@ class Rollout:
     states: np.ndarray
     actions: np.ndarray
     success_step: int | None    # first step t >= 0 at which the state is a success
+    source: str = 'box'         # how its goal was drawn (GOAL_SOURCES)
 
     @property
     def success(self) -> bool:
@@ -52,16 +62,27 @@ def sample_goals(spec, n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def collect_rollouts(task: str, checkpoint: str = '', goals: int = 100, seed: int = 0,
-                     progress=None) -> list[Rollout]:
-    """Run the policy mode for ``goals`` full episodes, one goal each (env seeds seed+i)."""
+                     progress=None, source: str = 'box') -> list[Rollout]:
+    """
+    Run the policy mode for ``goals`` full episodes, one goal each (env seeds seed+i).
+
+    ``source`` (``GOAL_SOURCES``): 'box' draws the goals uniformly from the goal box, 'env'
+    lets the env's reset draw them as sim_bridge does.
+    """
     from sim_bridge import tasks
+    if source not in GOAL_SOURCES:
+        raise ValueError(f'goal source {source!r}: choose from {", ".join(GOAL_SOURCES)}')
     spec = tasks.get_spec(task)
     actor = load_actor(checkpoint or default_checkpoint(task), spec)
     env = tasks.make(task)
     rng = np.random.default_rng(seed)
+    positions = sample_goals(spec, goals, rng) if source == 'box' else [None] * goals
     out = []
-    for i, position in enumerate(sample_goals(spec, goals, rng)):
-        obs, info = env.reset(seed=seed + i, options={'goal_position': position})
+    for i, position in enumerate(positions):
+        options = None if position is None else {'goal_position': position}
+        obs, info = env.reset(seed=seed + i, options=options)
+        if position is None:
+            position = np.asarray(env.unwrapped.goal_position, dtype=np.float64)
         states, actions = [env.state_vector()], []
         first = 0 if info['is_success'] else None
         for t in range(spec.episode_steps):
@@ -74,7 +95,7 @@ def collect_rollouts(task: str, checkpoint: str = '', goals: int = 100, seed: in
             if terminated or truncated:
                 break
         out.append(Rollout(np.asarray(position), spec.goal_from_position(position),
-                           np.array(states), np.array(actions), first))
+                           np.array(states), np.array(actions), first, source))
         if progress is not None:
             progress(i + 1)
     env.close()
@@ -82,15 +103,27 @@ def collect_rollouts(task: str, checkpoint: str = '', goals: int = 100, seed: in
 
 
 def onset(forecaster: ReachForecaster, rollouts: list[Rollout]) -> dict[str, np.ndarray]:
-    """Forecast each rollout at goal onset, from its first state and action."""
+    """Forecast each rollout at goal onset, from its first state and action (and features)."""
     states = np.array([r.states[0] for r in rollouts])
     actions = np.array([r.actions[0] for r in rollouts])
     goals = np.array([r.goal for r in rollouts])
     dist, expected, p50, p90, log_q, probability = forecaster.batch(states, actions, goals)
+    features = forecaster.features(states, goals, (dist, expected, p50, p90, log_q))
     return {'distribution': dist, 'expected': expected, 'p50': p50, 'p90': p90, 'log_q': log_q,
-            'probability': probability,
+            'probability': probability, 'features': features,
+            'source': np.array([r.source for r in rollouts]),
             'success': np.array([r.success for r in rollouts]),
             'steps': np.array([r.success_step if r.success else -1 for r in rollouts])}
+
+
+def probability_figures(probability, success) -> dict:
+    """ECE (10 bins), its floor for calibrated predictions, log loss, Brier and AUC."""
+    p, y = np.asarray(probability, float), np.asarray(success, bool)
+    return {'ece': calibration.reliability(p, y, bins=10)['ece'],
+            'ece_if_calibrated': calibration.ece_if_calibrated(p, bins=10),
+            'log_loss': calibration.log_loss(p, y), 'brier': calibration.brier(p, y),
+            'auc': calibration.roc_auc(p, y), 'goals': int(y.size),
+            'success_rate': float(y.mean())}
 
 
 def relabelled_pairs(forecaster: ReachForecaster, rollouts: list[Rollout], n: int,
@@ -119,25 +152,85 @@ def relabelled_pairs(forecaster: ReachForecaster, rollouts: list[Rollout], n: in
     return dist, dt, before
 
 
-def fit_calibration(task: str, checkpoint: str = '', goals: int = 500, seed: int = 1000,
-                    progress=None) -> tuple[CalibrationMap, str]:
-    """Fit P(reach) on fresh rollouts (env seeds ``seed``..) and save it beside the checkpoint."""
+def fit_calibration(task: str, checkpoint: str = '', goals: int = 1000, seed: int = 1000,
+                    progress=None, source: str = 'both', validation: float = 0.25,
+                    features=DEFAULT_FEATURES) -> tuple[CalibrationMap, str]:
+    """
+    Fit P(reach) on fresh rollouts (env seeds ``seed``..) and save it beside the checkpoint.
+
+    ``source`` 'both' draws half the goals as sim_bridge does ('env') and half uniformly from
+    the goal box ('box', what a user may command); or one of them. A share ``validation`` of
+    the goals (stratified: that share of each source's successes and of its failures) is held
+    out: the map is fitted on the rest
+    (``CalibrationMap.fit_features``) and its figures on the held-out goals are stored in the
+    file (``validation``), beside those of the map of log Q alone fitted on the same goals
+    (``validation_log_q_only``). The shipped map is the one those figures describe.
+    """
     from sim_bridge.tasks import get_spec
+    from training import checkpoint as ckpt
+    sources = list(GOAL_SOURCES) if source == 'both' else [source]
+    if any(s not in GOAL_SOURCES for s in sources):
+        raise ValueError(f'goal source {source!r}: choose from both, {", ".join(GOAL_SOURCES)}')
+    if not 0.0 < validation < 1.0:
+        raise ValueError(f'validation must be a share in (0, 1), got {validation}')
     path = str(checkpoint or default_checkpoint(task))
     forecaster, _ = load_forecaster(path, get_spec(task))
     if forecaster is None:
         raise ValueError(f'checkpoint {path} gives no forecast (no DNCE critic)')
-    rows = onset(forecaster, collect_rollouts(task, path, goals, seed, progress))
-    from training import checkpoint as ckpt
+    forecaster.calibration = None
+    rollouts, first, seeds = [], seed, {}
+    for i, name in enumerate(sources):
+        n = goals // len(sources) + (1 if i < goals % len(sources) else 0)
+        rollouts += collect_rollouts(task, path, n, first, progress, name)
+        seeds[name] = f'{first}..{first + n - 1}'
+        first += n
+    rows = onset(forecaster, rollouts)
+    y = rows['success']
+    rng = np.random.default_rng(seed)
+    held = np.zeros(y.size, dtype=bool)
+    for name in sources:  # the same share of each source, of its successes and failures
+        for outcome in (True, False):
+            index = rng.permutation(np.flatnonzero((rows['source'] == name) & (y == outcome)))
+            held[index[:int(round(validation * index.size))]] = True
+    if held.all() or not held.any():
+        raise ValueError(f'{goals} goals leave no training or no validation goals at '
+                         f'validation {validation}')
+    train = {k: v[~held] for k, v in rows['features'].items()}
     counters = ckpt.read_numpy(path)[1].get('counters', {})
-    cal = CalibrationMap.fit(rows['log_q'], rows['success'],
-                             meta={'task': task, 'checkpoint': str(path).rsplit('/', 1)[-1],
-                                   'checkpoint_counters': counters,
-                                   'goals': goals, 'env_seeds': f'{seed}..{seed + goals - 1}',
-                                   'fitted_at': 'goal onset'})
+    meta = {'task': task, 'checkpoint': str(path).rsplit('/', 1)[-1],
+            'checkpoint_counters': counters, 'goals': goals,
+            'env_seeds': f'{seed}..{first - 1}', 'goal_sources': {
+                name: f'{GOAL_SOURCES[name]}; env seeds {seeds[name]}' for name in sources},
+            'fitted_at': 'goal onset', 'train_goals': int((~held).sum()),
+            'validation_goals': int(held.sum()),
+            'command': f'dnce forecast --task {task} --calibrate --goals {goals} --seed '
+                       f'{seed} --goal-source {source} --validation {validation:g}'
+                       + (f' --features {",".join(features)}'
+                          if tuple(features) != DEFAULT_FEATURES else '')}
+    cal = CalibrationMap.fit_features(train, y[~held], features, seed=seed, meta=meta)
+    log_q_only = CalibrationMap.fit(rows['log_q'][~held], y[~held])
+
+    def report(cal_map):
+        p = cal_map.predict({k: v[held] for k, v in rows['features'].items()})
+        out = {'all': probability_figures(p, y[held])}
+        for name in sources:
+            mine = rows['source'][held] == name
+            if len(sources) > 1 and mine.sum() >= 2:
+                out[name] = probability_figures(p[mine], y[held][mine])
+        return _rounded(out)
+    cal.meta['validation'] = report(cal)
+    cal.meta['validation_log_q_only'] = report(log_q_only)
     out = calibration_path(path)
     cal.save(out)
     return cal, str(out)
+
+
+def _rounded(value):
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, float):
+        return round(value, 4) if math.isfinite(value) else None
+    return value
 
 
 def spearman(x, y) -> float:
@@ -148,8 +241,14 @@ def spearman(x, y) -> float:
 
 
 def quality_figures(task: str, checkpoint: str = '', goals: int = 500, pairs: int = 4000,
-                    seed: int = 0, min_reach_probability: float = 0.5, progress=None) -> dict:
-    """Calibration, ETA and flagging figures on ``goals`` held-out rollouts."""
+                    seed: int = 0, min_reach_probability: float = 0.5, progress=None,
+                    env_goals: int = 0) -> dict:
+    """
+    Calibration, ETA and flagging figures on ``goals`` held-out rollouts (box goals).
+
+    ``env_goals`` > 0 adds the P(reach) figures of as many goals drawn as sim_bridge draws
+    them (``*_env_goals``).
+    """
     from sim_bridge.tasks import get_spec
     spec = get_spec(task)
     path = str(checkpoint or default_checkpoint(task))
@@ -177,8 +276,11 @@ def quality_figures(task: str, checkpoint: str = '', goals: int = 500, pairs: in
     if rows['probability'] is not None:
         rel = calibration.reliability(rows['probability'], rows['success'], bins=10)
         flagged = rows['probability'] < min_reach_probability
+        more = probability_figures(rows['probability'], rows['success'])
         figures.update({
             'p_reach_ece': rel['ece'],
+            'p_reach_ece_if_calibrated': more['ece_if_calibrated'],
+            'p_reach_log_loss': more['log_loss'], 'p_reach_auc': more['auc'],
             'flagged': int(flagged.sum()),
             'flagged_among_reached': float(flagged[rows['success']].mean())
             if rows['success'].any() else float('nan'),
@@ -188,6 +290,16 @@ def quality_figures(task: str, checkpoint: str = '', goals: int = 500, pairs: in
         figures['_reliability'] = rel
     else:
         figures['p_reach_ece'] = float('nan')
+    if env_goals > 0 and rows['probability'] is not None:
+        # Goals as sim_bridge draws them (the maze: free cells only), same env seeds.
+        env_rows = onset(forecaster, collect_rollouts(task, path, env_goals, seed, None, 'env'))
+        more = probability_figures(env_rows['probability'], env_rows['success'])
+        figures.update({'env_goals': env_goals,
+                        'env_goals_success_rate': more['success_rate'],
+                        'p_reach_ece_env_goals': more['ece'],
+                        'p_reach_ece_if_calibrated_env_goals': more['ece_if_calibrated'],
+                        'p_reach_log_loss_env_goals': more['log_loss'],
+                        'p_reach_auc_env_goals': more['auc']})
     figures['_offsets'] = offsets
     figures['_rows'] = rows
     return figures
@@ -448,8 +560,15 @@ def ros_figures(task: str, goals: int, checkpoint: str = '') -> dict:
            'ros_success_rate': float(rows['success'].mean()) if len(rows['success'])
            else float('nan')}
     if len(rows['success']) and np.all(np.isfinite(rows['probability'])):
-        out['ros_p_reach_ece'] = calibration.reliability(rows['probability'],
-                                                         rows['success'])['ece']
+        more = probability_figures(rows['probability'], rows['success'])
+        out.update({'ros_p_reach_ece': more['ece'],
+                    'ros_p_reach_ece_if_calibrated': more['ece_if_calibrated'],
+                    'ros_p_reach_auc': more['auc']})
+        fresh = ~rows['stale']  # the episode's first observation was answered for its goal
+        if fresh.sum() >= 2:
+            more = probability_figures(rows['probability'][fresh], rows['success'][fresh])
+            out.update({'ros_goals_fresh': int(fresh.sum()), 'ros_p_reach_ece_fresh': more['ece'],
+                        'ros_p_reach_auc_fresh': more['auc']})
     reached = rows['success'] & (rows['steps'] > 0)
     out['ros_eta_spearman'] = spearman(rows['expected'][reached], rows['steps'][reached])
     return out
@@ -458,7 +577,7 @@ def ros_figures(task: str, goals: int, checkpoint: str = '') -> dict:
 def run_forecast_bench(task: str = 'fetch_reach', checkpoint: str = '', goals: int = 500,
                        pairs: int = 4000, rounds: int = 1000, seed: int = 0,
                        ros_goals: int = 200) -> dict:
-    figures = quality_figures(task, checkpoint, goals, pairs, seed)
+    figures = quality_figures(task, checkpoint, goals, pairs, seed, env_goals=goals)
     cost = forecast_cost_us(task, checkpoint)
     out = {}
     if rounds > 0:
@@ -492,12 +611,17 @@ def print_table(f: dict) -> None:
         return f'{v:.3f}' if isinstance(v, float) else ('-' if v is None else str(v))
     print(f'reach forecast, {f["task"]}: {f["goals"]} held-out goals')
     for key in ('success_rate', 'eq6_offset_ece', 'eq6_pairs', 'eq6_offset_ece_approach',
-                'eq6_pairs_approach', 'p_reach_ece', 'eta_spearman', 'eta_goals',
+                'eq6_pairs_approach', 'p_reach_ece', 'p_reach_ece_if_calibrated',
+                'p_reach_log_loss', 'p_reach_auc', 'env_goals', 'env_goals_success_rate',
+                'p_reach_ece_env_goals', 'p_reach_ece_if_calibrated_env_goals',
+                'p_reach_log_loss_env_goals', 'p_reach_auc_env_goals', 'eta_spearman', 'eta_goals',
                 'reached_at_onset', 'mean_expected_steps', 'mean_observed_steps', 'flagged',
                 'flagged_among_reached', 'flagged_among_failed', 'actor_us', 'forecast_us',
                 'forecast_vs_actor_cost', 'rtt_on_vs_off_p50', 'rtt_on_vs_off_p99',
                 'rtt_off_p50_us', 'rtt_on_p50_us', 'rtt_off_p99_us', 'rtt_on_p99_us',
                 'forecasts_published', 'ros_goals', 'ros_success_rate', 'ros_p_reach_ece',
+                'ros_p_reach_ece_if_calibrated', 'ros_p_reach_auc', 'ros_goals_fresh',
+                'ros_p_reach_ece_fresh', 'ros_p_reach_auc_fresh',
                 'ros_eta_spearman', 'ros_episodes_first_answered_for_previous_goal',
                 'flag_goals_below_10pct', 'flagged_share_below_10pct',
                 'flag_goals_above_90pct', 'flagged_share_above_90pct'):

@@ -423,6 +423,10 @@ def run_fuzz(messages: int = 10000, max_len: int = 10**6, seed: int = 0, recorde
             'rss_growth_after_first_round': later, 'rounds': rounds,
             'rss_growth': growth,
             'rss_mb_after': {n: round(a['rss_kb'] / 1024, 1) for n, a in after.items() if a},
+            'rss_mb_per_round': {n: [round(before[n]['rss_kb'] / 1024, 1)]
+                                 + [round(r[n]['rss_kb'] / 1024, 1) for r in per_round]
+                                 for n in before if before[n]
+                                 and all(r.get(n) for r in per_round)},
             'messages_per_topic': messages, 'max_len': max_len, 'seed': seed,
             'topics': sorted(sent), 'messages_sent': sum(sent.values()),
             'fuzz_s': round(fuzz_s, 1),

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from dnce_ros.orchestration.learn import (read_json, start_learner, start_robots,
                                           stop_children_on_sigterm, wait_for_actor)
+from dnce_ros.orchestration.logs import read_log
 from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
 
 ENDED = re.compile(r'episode \d+ ended: \w+ after (\d+) steps')
@@ -29,9 +30,10 @@ def _status(out: Path) -> dict:
 def _produced(log_dir: Path, robots: int) -> int:
     total = 0
     for i in range(robots):
-        log = log_dir / f'sim_bridge_robot_{i}.log'
-        if log.exists():
-            total += sum(int(m.group(1)) for m in ENDED.finditer(log.read_text()))
+        # With the files it rolled into: at the default bounds a sim's log would take
+        # thousands of hours to roll past its backups.
+        log = read_log(log_dir / f'sim_bridge_robot_{i}.log')
+        total += sum(int(m.group(1)) for m in ENDED.finditer(log))
     return total
 
 

@@ -39,6 +39,11 @@ def add_parser(sub) -> None:
     p.add_argument('--rate', type=float, default=1000.0, help='flood: goals per second')
     p.add_argument('--messages', type=int, default=10000,
                    help='fuzz: messages per topic and node')
+    p.add_argument('--max-len', type=int, default=10**6,
+                   help='fuzz: the longest vector (values; images up to 3x this in bytes)')
+    p.add_argument('--fuzz-rounds', type=int, default=2,
+                   help='fuzz: rounds the messages are sent in, RSS read after each (memory '
+                   'that still grows after the first round is not a high-water mark)')
     p.add_argument('--config', default='', help='ingest: learner hyper-parameters')
     p.add_argument('--minutes', type=float, default=30.0, help='soak: minutes to run')
     p.add_argument('--out', default='', help='soak: directory for samples.jsonl, soak.json, '
@@ -59,7 +64,7 @@ def run(args) -> int:
         print_table(figures)
     elif args.what == 'fuzz':
         from dnce_ros.bench.fuzz import print_table, run_fuzz
-        figures = run_fuzz(args.messages)
+        figures = run_fuzz(args.messages, args.max_len, rounds=args.fuzz_rounds)
         print_table(figures)
     elif args.what == 'soak':
         from dnce_ros.bench.soak import print_table, run_soak

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from dnce_ros.cli.common import err
+from dnce_ros.cli.common import add_log_options, err, log_bounds
 
 
 def add_parser(sub) -> None:
@@ -14,9 +14,10 @@ def add_parser(sub) -> None:
     p.add_argument('--checkpoint', default='')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--log-dir', default=None, help='write each node\'s output here')
+    add_log_options(p)
     p.add_argument('--record', default='', metavar='FILE.gif',
-                   help='render the run offscreen (MUJOCO_GL=egl) with the goal drawn in, '
-                   'to this GIF (MuJoCo tasks)')
+                   help='render the run offscreen with the goal drawn in, to this GIF '
+                   '(MuJoCo tasks: MUJOCO_GL=egl; maze and toy MDPs: top-down 2-D)')
     p.set_defaults(func=run)
 
 
@@ -43,7 +44,8 @@ def run(args) -> int:
     try:
         report = run_demo(args.task, args.goals, args.checkpoint, args.seed,
                           Path(args.log_dir) if args.log_dir else None,
-                          record=str(Path(args.record).resolve()) if args.record else '')
+                          record=str(Path(args.record).resolve()) if args.record else '',
+                          **log_bounds(args))
     except (ChildDied, TimeoutError) as exc:
         err('demo', str(exc))
         return 1

@@ -7,11 +7,17 @@ from dnce_ros.cli.common import err
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser('eval', help='evaluate a checkpoint with the policy mode (no ROS)')
+    p = sub.add_parser('eval', help='evaluate a checkpoint with the policy mode (no ROS)',
+                       description='Success (within the task radius at any step), mean steps '
+                       'to the first success, and the goal distance where each full-length '
+                       'episode ends (mean, median, p90, in metres): the precision.')
     p.add_argument('--task', default='fetch_reach')
     p.add_argument('--checkpoint', default='')
     p.add_argument('--episodes', type=int, default=50)
     p.add_argument('--seed', type=int, default=12345)
+    p.add_argument('--final-approach', type=float, default=0.0, metavar='RADIUS',
+                   help="with policy_node's last leg (its final_approach_radius, m): within "
+                   'RADIUS of the goal a straight step onto it; 0 = the learned policy alone')
     p.set_defaults(func=run)
 
 
@@ -26,6 +32,15 @@ def run(args) -> int:
     except (KeyError, CheckpointError) as exc:
         err('eval', exc.args[0])
         return 2
-    result = evaluate(tasks.make(args.task), lambda o: actor(o, True), args.episodes, args.seed)
-    print(json.dumps({'task': args.task, 'episodes': args.episodes, **result}))
+    from dnce_ros.control.commands import final_approach
+    env = tasks.make(args.task)
+
+    def act(obs):
+        if args.final_approach <= 0:
+            return actor(obs, True)
+        return final_approach(spec, actor(obs, True)[0], obs[0, :spec.state_dim],
+                              env.goal_position, args.final_approach)[None]
+    result = evaluate(env, act, args.episodes, args.seed)
+    print(json.dumps({'task': args.task, 'episodes': args.episodes,
+                      'final_approach_radius': args.final_approach, **result}))
     return 0

@@ -14,8 +14,9 @@ def add_parser(sub) -> None:
     p.add_argument('--out', default='runs/forecast', help='directory for the PNGs and '
                    'forecast.json')
     p.add_argument('--episodes', type=int, default=4, help='episodes plotted one by one')
-    p.add_argument('--goals', type=int, default=200,
-                   help='rollouts for the reliability diagrams (or, with --calibrate, the fit)')
+    p.add_argument('--goals', type=int, default=None,
+                   help='rollouts for the reliability diagrams (default 200) or, with '
+                   '--calibrate, for the fit and its validation (default 1000)')
     p.add_argument('--pairs', type=int, default=4000,
                    help='relabelled (state, goal) pairs for the Eq. 6 reliability diagram')
     p.add_argument('--seed', type=int, default=0, help='first env seed (the shipped map is '
@@ -23,6 +24,16 @@ def add_parser(sub) -> None:
     p.add_argument('--calibrate', action='store_true',
                    help='fit P(reach) on --goals rollouts from --seed and write '
                    '<checkpoint stem>.calibration.json beside the checkpoint')
+    p.add_argument('--goal-source', choices=('both', 'env', 'box'), default='both',
+                   help='--calibrate: goals as sim_bridge draws them (env), uniform in the '
+                   'goal box (box), or half of each (both, the default)')
+    p.add_argument('--validation', type=float, default=0.25,
+                   help='--calibrate: share of the goals held out; their figures go in the '
+                   'file (default 0.25)')
+    p.add_argument('--features', default='',
+                   help='--calibrate: comma-separated features of the map (default: '
+                   'dnce_ros.control.forecast.DEFAULT_FEATURES; the choice: FEATURES, see '
+                   'the README, "Reach forecast")')
     p.set_defaults(func=run)
 
 
@@ -31,13 +42,22 @@ def run(args) -> int:
 
     from dnce_ros.bench import forecast as fb
     from training.checkpoint import CheckpointError
+    if args.goals is None:
+        args.goals = 1000 if args.calibrate else 200
     if args.goals < 2 or args.episodes < 0 or args.pairs < 1:
         err('forecast', '--goals must be >= 2, --episodes >= 0 and --pairs >= 1')
         return 2
+    from dnce_ros.control.forecast import DEFAULT_FEATURES
+    features = tuple(f.strip() for f in args.features.split(',') if f.strip()) \
+        or DEFAULT_FEATURES
     try:
         if args.calibrate:
-            cal, path = fb.fit_calibration(args.task, args.checkpoint, args.goals, args.seed)
-            print(json.dumps({'calibration': path, 'knots': int(cal.log_q.size), **cal.meta}))
+            cal, path = fb.fit_calibration(args.task, args.checkpoint, args.goals, args.seed,
+                                           source=args.goal_source,
+                                           validation=args.validation, features=features)
+            print(json.dumps({'calibration': path, 'features': list(cal.features),
+                              'weight': cal.weight.tolist(), 'knots': int(cal.knots.size),
+                              **cal.meta}))
             return 0
         summary = plot_all(args.task, args.checkpoint, Path(args.out), args.episodes,
                            args.goals, args.pairs, args.seed)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-from dnce_ros.cli.common import err
+from dnce_ros.cli.common import add_log_options, err, log_bounds
 
 
 def add_parser(sub) -> None:
@@ -25,6 +25,7 @@ def add_parser(sub) -> None:
     p.add_argument('--until', type=float, default=None, metavar='SUCCESS',
                    help='stop once an evaluation reaches this success rate')
     p.add_argument('--log-dir', default=None, help="each node's output (default OUT/logs)")
+    add_log_options(p)
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=run)
 
@@ -67,7 +68,7 @@ def run(args) -> int:
         summary = run_learning(args.task, args.robots, args.steps, args.out, args.config,
                                args.seed, args.eval_every, args.eval_episodes, overrides,
                                args.record, args.storage, args.log_dir, args.until,
-                               progress=show)
+                               progress=show, **log_bounds(args))
     except (ChildDied, TimeoutError, FileExistsError) as exc:
         bar.close()
         err('learn', str(exc))

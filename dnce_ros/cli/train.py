@@ -19,6 +19,10 @@ def add_parser(sub) -> None:
     p.add_argument('--seeds', type=int, nargs='+', default=None, metavar='SEED',
                    help='train these seeds side by side in one process (batched updates), '
                    'each into OUT/seed_<k>/ as a single run; instead of --seed')
+    p.add_argument('--tasks', nargs='+', default=None, metavar='TASK',
+                   help='train these tasks side by side in one process (batched updates; they '
+                   'need the same observation/action sizes and episode length, e.g. '
+                   'sawyer_push sawyer_bin), each into OUT/<task>/seed_<k>/; instead of --task')
     p.add_argument('--resume', action='store_true', help='continue from OUT/checkpoint')
     p.add_argument('--device', default='auto', help="'auto' (CUDA when present), 'cpu', 'cuda'")
     p.add_argument('--set', action='append', metavar='KEY=VALUE',
@@ -44,7 +48,7 @@ def yaml_value(text: str):
 def run(args) -> int:
     from training.config import TrainConfig, default_config_path, fields
     from training.checkpoint import CheckpointError
-    from training.trainer import NonFiniteLoss, train, train_seeds
+    from training.trainer import NonFiniteLoss, train, train_seeds, train_tasks
     overrides = {f.name: getattr(args, f.name) for f in fields()}
     config_path = args.config or default_config_path()
     try:
@@ -58,16 +62,27 @@ def run(args) -> int:
         if args.seeds is not None:
             from training.seed_batch import check_seeds
             check_seeds(args.seeds)
+        if args.tasks is not None:
+            from training.seed_batch import check_tasks
+            check_tasks(args.tasks)
     except (ValueError, OSError) as exc:
         err('train', str(exc))
         return 2
+    except KeyError as exc:
+        err('train', exc.args[0])
+        return 2
     if args.bag:
-        if args.seeds:
-            err('train', '--seeds trains by collecting; with --bag train one seed (--seed)')
+        if args.seeds or args.tasks:
+            err('train', '--seeds and --tasks train by collecting; with --bag train one seed '
+                'of one task (--seed, --task)')
             return 2
         return train_from_bags(args, config)
     try:
-        if args.seeds:
+        if args.tasks:
+            summary = train_tasks(config, args.tasks, args.seeds or [config.seed], args.out,
+                                  resume=args.resume, device=args.device,
+                                  progress=not args.quiet)
+        elif args.seeds:
             summary = train_seeds(config, args.seeds, args.out, resume=args.resume,
                                   device=args.device, progress=not args.quiet)
         else:

@@ -175,6 +175,36 @@ def twist_command(spec: TaskSpec, action: np.ndarray, ee_position: np.ndarray,
     return velocity
 
 
+def approaches_directly(spec: TaskSpec) -> bool:
+    """Whether the goal point is the end effector itself, moved by the action's first axes."""
+    if position_scale(spec) is None or spec.goal_nodes:
+        return False
+    source = list(spec.relabel_sources or spec.relabel_indices)[:spec.position_dims]
+    return source == list(range(spec.position_dims))
+
+
+def final_approach(spec: TaskSpec, action: np.ndarray, state: np.ndarray, goal_position,
+                   radius: float) -> np.ndarray:
+    """
+    Within ``radius`` of the goal, replace the action's position axes by a step onto it.
+
+    Elsewhere, and for tasks whose goal point is not the end effector, return the action.
+    The critic scores reaching the goal's 5 cm ball, so the learned policy settles a few
+    centimetres off (docs/RESULTS.md, precision); a user commanding a pose wants it hit. The
+    step is the displacement left, in action units (clipped to [-1, 1]), like a servo's last
+    leg; the learned policy still brings the arm there and drives every other channel.
+    """
+    if radius <= 0 or goal_position is None or not approaches_directly(spec):
+        return action
+    n = spec.position_dims
+    gap = np.asarray(goal_position, dtype=np.float64)[:n] - ee_position_of(spec, state)[:n]
+    if float(np.linalg.norm(gap)) >= radius:
+        return action
+    out = np.array(action, dtype=np.float64, copy=True)
+    out[:n] = np.clip(gap / position_scale(spec), -1.0, 1.0)
+    return out
+
+
 def ee_position_of(spec: TaskSpec, state: np.ndarray) -> np.ndarray:
     """Return the end effector's position in a state vector (its first components)."""
     state = np.asarray(state, dtype=np.float64)

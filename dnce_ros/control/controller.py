@@ -15,8 +15,17 @@ import numpy as np
 from sim_bridge import health
 from sim_bridge.tasks import TaskSpec
 from dnce_ros.control.commands import (GoalOutcome, GoalTracker, Workspace, ee_position_of,
-                                       twist_command)
+                                       final_approach, twist_command)
 from dnce_ros.control.policy import GoalReachingPolicy
+
+
+@dataclasses.dataclass
+class GoalStart:
+    """A goal that has just become the one acted on, and the goal it replaced."""
+
+    position: np.ndarray
+    key: int | None               # its stamp (ns), None when unstamped
+    replaced: GoalOutcome | None  # the previous goal's outcome, if it was still open
 
 
 @dataclasses.dataclass
@@ -25,14 +34,25 @@ class Command:
     twist: np.ndarray | None  # linear velocity, m/s in world; None for discrete tasks
     gripper: float | None     # the action's gripper channel, for tasks that have one
     outcome: GoalOutcome | None = None
+    started: GoalStart | None = None  # a goal that waited for this state's stamp
+
+
+# A goal stamped at most this many control periods after the newest state waits for the first
+# state of its time. sim_bridge stamps an episode's goal with the stamp of the episode's first
+# observation and sends both at once; one executor takes the goal first, so without the wait
+# the previous episode's last state would be judged against the next goal. A robot's user
+# stamping a goal "now" gets it from the next state on, at most a period later.
+GOAL_DEFER_PERIODS = 2
 
 
 class PolicyController:
     """Answer states with commands for the current goal; stop and cancel are honoured."""
 
     def __init__(self, spec: TaskSpec, actor, deterministic: bool, seed: int,
-                 workspace: Workspace, timeout_steps: int = 0):
+                 workspace: Workspace, timeout_steps: int = 0,
+                 final_approach_radius: float = 0.0):
         self.spec = spec
+        self.final_approach_radius = final_approach_radius
         self.policy = GoalReachingPolicy(spec, actor, deterministic, seed)
         self.tracker = GoalTracker(spec, timeout_steps)
         self.workspace = workspace
@@ -42,6 +62,9 @@ class PolicyController:
         self.observations = health.Meter()
         self.actions = health.Meter()
         self.rejected: dict[str, int] = {}
+        self.newest_key: int | None = None
+        self.pending: tuple[np.ndarray, int] | None = None
+        self.defer_ns = int(round(GOAL_DEFER_PERIODS * spec.control_dt * 1e9))
 
     def reject(self, kind: str) -> None:
         self.rejected[kind] = self.rejected.get(kind, 0) + 1
@@ -50,13 +73,33 @@ class PolicyController:
     def has_goal(self) -> bool:
         return self.policy.goal is not None
 
-    def set_goal(self, position) -> GoalOutcome | None:
-        """Accept a goal (ValueError says why not); return the replaced goal's outcome."""
+    def set_goal(self, position, key: int | None = None) -> GoalStart | None:
+        """
+        Accept a goal stamped ``key`` (ns); ValueError says why it is refused.
+
+        Return its GoalStart when it applies at once; None when its stamp lies just ahead
+        of the newest state (``GOAL_DEFER_PERIODS``): then the first state of its time starts
+        it (``Command.started``). A goal waiting for its time that a newer one supersedes
+        never starts and has no outcome.
+        """
+        problem = self.spec.goal_position_problem(position)
+        if problem:
+            raise ValueError(problem)
+        position = np.asarray(position, dtype=np.float64).copy()
+        newest = self.newest_key
+        if key and newest is not None and 0 < key - newest <= self.defer_ns:
+            self.pending = (position, key)
+            return None
+        self.pending = None
+        return self._start(position, key)
+
+    def _start(self, position: np.ndarray, key: int | None) -> GoalStart:
         self.policy.set_goal_position(position)
-        return self.tracker.new_goal(position)
+        return GoalStart(position, key, self.tracker.new_goal(position))
 
     def cancel(self) -> GoalOutcome | None:
-        """Drop the goal: no command is sent until the next one."""
+        """Drop the goal (and one waiting for its time): no command until the next one."""
+        self.pending = None
         self.policy.goal = None
         self.policy.goal_position = None
         return self.tracker.cancel()
@@ -77,11 +120,19 @@ class PolicyController:
         frame of an image task); the state vector still decides the goal's outcome.
         ``twist=False`` skips the Cartesian command (nobody listens to it).
         """
+        started = None
+        if self.pending is not None and key >= self.pending[1]:
+            started = self._start(*self.pending)
+            self.pending = None
+        self.newest_key = key if self.newest_key is None else max(self.newest_key, key)
         if not self.has_goal:
             return None
         outcome = None if self.spec.is_image and state is None \
             else self.tracker.observe(state, key)
         action = self.policy.act(state if actor_input is None else actor_input)
+        if state is not None:
+            action = final_approach(self.spec, action, state, self.policy.goal_position,
+                                    self.final_approach_radius)
         if self.stopped:
             action = np.zeros_like(action)
         # Without a state vector (an image task's frame came alone) there is no position to
@@ -89,4 +140,4 @@ class PolicyController:
         velocity = None if state is None or not twist else twist_command(
             self.spec, action, ee_position_of(self.spec, state), self.workspace)
         gripper = None if self.gripper_index is None else float(action[self.gripper_index])
-        return Command(action, velocity, gripper, outcome)
+        return Command(action, velocity, gripper, outcome, started)

@@ -11,13 +11,16 @@ From it, in numpy like the actor (policy_node stays free of torch):
   steps by which arrival is 50 % and 90 % likely given arrival (h: "h or more");
 - log Q, Eq. 12: a relative reachability score, not a probability;
 - P(reach): the probability that the goal is reached within an episode's length, which only
-  a calibration map fitted on held-out rollouts can give (``CalibrationMap``, a JSON file
-  shipped beside the checkpoint: ``<checkpoint stem>.calibration.json``).
+  a calibration map fitted on held-out rollouts can give (``CalibrationMap``: a monotone map
+  of a linear index over the forecast's own numbers, by default log Q and the straight-line
+  goal distance; a JSON file shipped beside the checkpoint:
+  ``<checkpoint stem>.calibration.json``).
 
-Eq. 6 and the calibration measures are ``training.calibration``'s (numpy, no torch).
+Eq. 6, the calibration measures and the fits are ``training.calibration``'s (numpy, no torch).
 """
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import json
 import math
@@ -30,7 +33,8 @@ from training import checkpoint as ckpt
 
 # Algorithms whose critic logits are Eq. 4's per-bin log ratios, so that Eq. 6 and 12 apply.
 FORECAST_ALGOS = ('dnce', 'dnce_tc', 'dnce_tc1')
-CALIBRATION_FORMAT = 'dnce_reach_calibration/1'
+CALIBRATION_FORMAT = 'dnce_reach_calibration/2'
+LEGACY_FORMAT = 'dnce_reach_calibration/1'  # knots of log Q alone: still read
 
 
 class ForecastUnavailable(Exception):
@@ -204,39 +208,166 @@ def summarise(logits: np.ndarray, gamma: float, prior: np.ndarray | None = None)
     return distribution, expected, p50, p90, log_q
 
 
+# What a calibration map may be a function of: numbers the forecaster computes anyway for one
+# (state, action, goal), with the direction in which P(reach) may move as each grows (+1 up,
+# -1 down, 0 either): the fit keeps to it (``training.calibration.fit_logistic``'s signs).
+FEATURES = {
+    'log_q': (+1, 'Eq. 12 log Q'),
+    'expected_steps': (-1, 'the mean of Eq. 6 (steps, the catch-all counted as h)'),
+    'p50_steps': (-1, 'the steps by which arrival is 50 % likely given arrival'),
+    'p90_steps': (-1, 'the steps by which arrival is 90 % likely given arrival'),
+    'catch_all': (0, "Eq. 6's share of the catch-all bin (h or more steps)"),
+    'goal_distance': (-1, "the straight-line distance in the task's goal space between the "
+                          "goal and the state's own goal half (goal_from_state): for a reach "
+                          "task the gripper's distance to the target"),
+}
+# On maze2d_stochastic's held-out goals the Eq. 6 summaries added nothing to these two (the
+# expected steps and the catch-all share are nearly collinear and took opposite weights);
+# ``--features`` adds them (docs/RESULTS.md, "Reach forecast").
+DEFAULT_FEATURES = ('log_q', 'goal_distance')
+REFIT = 'dnce forecast --task {task} --calibrate'
+
+
+def forecast_features(spec, distribution, expected, p50, p90, log_q, states, goals) -> dict:
+    """Return the ``FEATURES`` of N rows from ``summarise``'s outputs, states and goal halves."""
+    states = np.atleast_2d(np.asarray(states, dtype=np.float64))
+    goals = np.atleast_2d(np.asarray(goals, dtype=np.float64))
+    return {'log_q': np.asarray(log_q, np.float64),
+            'expected_steps': np.asarray(expected, np.float64),
+            'p50_steps': np.asarray(p50, np.float64),
+            'p90_steps': np.asarray(p90, np.float64),
+            'catch_all': np.asarray(distribution, np.float64)[:, -1],
+            'goal_distance': np.linalg.norm(spec.goal_from_state(states) - goals, axis=-1)}
+
+
 class CalibrationMap:
     """
-    log Q -> P(goal reached within an episode), monotone (isotonic), fitted on rollouts.
+    P(goal reached within an episode's length) from the forecast's features, fitted on rollouts.
 
-    Stored as knots (log Q, probability) with linear interpolation between them and the end
-    values beyond; ``fit`` runs pool-adjacent-violators on (log Q, success) pairs and puts a
-    knot at the mean log Q of each pooled block.
+    P = interp(score, knots, probability): a non-decreasing piecewise-linear map (isotonic
+    knots, flat beyond the ends) of one score, the linear index
+
+        score = bias + sum_f weight_f * (clip(x_f, low_f, high_f) - mean_f) / scale_f
+
+    over the named ``features`` (``FEATURES``). The weights keep the signs of ``FEATURES``, so
+    P(reach) never falls as log Q grows or rises as the goal gets farther. A map of log Q
+    alone with the identity index (no weights) is the first format's map
+    (``dnce_reach_calibration/1``, still read). Evaluation is numpy (``predict``) or plain
+    Python floats for one forecast (``probability_one``).
     """
 
-    def __init__(self, log_q, probability, meta: dict | None = None):
-        x = np.asarray(log_q, dtype=np.float64).ravel()
+    def __init__(self, knots, probability, meta: dict | None = None,
+                 features=('log_q',), low=None, high=None, mean=None, scale=None,
+                 weight=None, bias: float = 0.0):
+        x = np.asarray(knots, dtype=np.float64).ravel()
         y = np.asarray(probability, dtype=np.float64).ravel()
         if x.size == 0 or x.shape != y.shape:
-            raise ValueError(f'a calibration map needs as many probabilities as log Q knots '
+            raise ValueError(f'a calibration map needs as many probabilities as score knots '
                              f'(got {x.size} and {y.size})')
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             raise ValueError('calibration knots must be finite')
         if np.any(np.diff(x) < 0) or np.any(np.diff(y) < -1e-12):
-            raise ValueError('calibration knots must be sorted by log Q and non-decreasing')
+            raise ValueError('calibration knots must be sorted by score and non-decreasing')
         if np.any((y < 0) | (y > 1)):
             raise ValueError('calibration probabilities must lie in [0, 1]')
-        self.log_q, self.probability, self.meta = x, y, dict(meta or {})
+        self.features = tuple(str(f) for f in features)
+        unknown = [f for f in self.features if f not in FEATURES]
+        if not self.features or unknown:
+            raise ValueError(f'unknown calibration feature(s) {unknown or "(none)"}: this '
+                             f'version computes {", ".join(FEATURES)}')
+        n = len(self.features)
+        self.identity = weight is None
+        if self.identity and n != 1:
+            raise ValueError('a map of several features needs their weights')
 
-    def __call__(self, log_q) -> np.ndarray:
-        return np.interp(np.asarray(log_q, dtype=np.float64), self.log_q, self.probability)
+        def column(values, default, name, bound=False):
+            out = np.full(n, default, np.float64) if values is None else \
+                np.asarray(values, dtype=np.float64).ravel()
+            if out.shape != (n,) or np.any(np.isnan(out)) or (
+                    not bound and not np.all(np.isfinite(out))):
+                raise ValueError(f'calibration {name} must hold {n} '
+                                 f'{"numbers" if bound else "finite values"}')
+            return out
+        self.low = column(low, -np.inf, 'low', bound=True)
+        self.high = column(high, np.inf, 'high', bound=True)
+        self.mean = column(mean, 0.0, 'mean')
+        self.scale = column(scale, 1.0, 'scale')
+        self.weight = column(weight, 1.0, 'weight')
+        if np.any(self.low > self.high) or np.any(self.scale <= 0):
+            raise ValueError('calibration bounds must have low <= high and scales > 0')
+        wrong = [f for f, w in zip(self.features, self.weight) if w * FEATURES[f][0] < 0]
+        if not self.identity and wrong:
+            raise ValueError(f'calibration weights of {wrong} have the sign that would make '
+                             f'P(reach) move against them')
+        self.bias = float(bias)
+        if not math.isfinite(self.bias):
+            raise ValueError('calibration bias must be finite')
+        self.knots, self.probability, self.meta = x, y, dict(meta or {})
+        # Plain-float copies for the one-forecast path (no numpy call overhead).
+        self._rows = list(zip(self.low.tolist(), self.high.tolist(), self.mean.tolist(),
+                              (self.weight / self.scale).tolist()))
+        self._knots, self._probs = x.tolist(), y.tolist()
 
+    # -- evaluation -----------------------------------------------------------------------
+    def _matrix(self, values) -> np.ndarray:
+        if isinstance(values, dict):
+            missing = [f for f in self.features if f not in values]
+            if missing:
+                raise ValueError(f'calibration map needs the features {missing}')
+            return np.stack([np.asarray(values[f], np.float64).ravel()
+                             for f in self.features], axis=1)
+        x = np.asarray(values, dtype=np.float64)
+        if len(self.features) == 1 and x.ndim <= 1:
+            return x.reshape(-1, 1)
+        if x.ndim != 2 or x.shape[1] != len(self.features):
+            raise ValueError(f'calibration map needs (N, {len(self.features)}) features '
+                             f'{self.features}, got shape {x.shape}')
+        return x
+
+    def score(self, values) -> np.ndarray:
+        """Return the index of N rows: a dict of feature arrays or (N, F) in ``features`` order."""
+        x = self._matrix(values)
+        if self.identity:
+            return x[:, 0].copy()
+        return self.bias + ((np.clip(x, self.low, self.high) - self.mean) / self.scale) \
+            @ self.weight
+
+    def predict(self, values) -> np.ndarray:
+        return np.interp(self.score(values), self.knots, self.probability)
+
+    def __call__(self, values) -> np.ndarray:
+        """P(reach) of features (a dict, or log Q values for a map of log Q alone)."""
+        out = self.predict(values)
+        if not isinstance(values, dict) and np.ndim(values) == 0:
+            return out[0]
+        return out
+
+    def probability_one(self, values) -> float:
+        """P(reach) of one row, ``values`` in ``features`` order (floats)."""
+        if self.identity:
+            score = float(values[0])
+        else:
+            score = self.bias
+            for v, (lo, hi, mu, w) in zip(values, self._rows):
+                score += w * (min(max(float(v), lo), hi) - mu)
+        knots, probs = self._knots, self._probs
+        if score <= knots[0]:
+            return probs[0]
+        if score >= knots[-1]:
+            return probs[-1]
+        i = bisect.bisect_right(knots, score)
+        x0, x1 = knots[i - 1], knots[i]
+        return probs[i - 1] + (probs[i] - probs[i - 1]) * (score - x0) / (x1 - x0)
+
+    # -- fitting ----------------------------------------------------------------------------
     @classmethod
     def fit(cls, log_q, success, meta: dict | None = None, prior: float = 1.0):
         """
-        Isotonic fit of success on log Q; each block's rate is shrunk by ``prior`` pseudo-counts.
+        Isotonic fit of success on log Q alone (the first format's map).
 
-        The shrinkage (``prior`` / 2 successes and failures per block) keeps a small block of
-        only successes (or failures) from claiming exactly 1 (or 0).
+        Each block's rate is shrunk by ``prior`` pseudo-counts (``prior`` / 2 successes and
+        failures), so that a small block of only successes (or failures) does not claim
+        exactly 1 (or 0).
         """
         x = np.asarray(log_q, dtype=np.float64).ravel()
         y = np.asarray(success, dtype=np.float64).ravel()
@@ -245,28 +376,106 @@ class CalibrationMap:
                              f'{y.size}')
         if not np.all(np.isfinite(x)) or not np.all((y == 0) | (y == 1)):
             raise ValueError('fitting needs finite log Q and 0/1 successes')
-        order = np.argsort(x, kind='stable')
-        x, y = x[order], y[order]
-        blocks = []  # [sum_y, n, sum_x]
-        for xi, yi in zip(x, y):
-            blocks.append([yi, 1.0, xi])
-            # Pool while the previous block's rate is not below this one's.
-            while len(blocks) > 1 and (blocks[-2][0] * blocks[-1][1]
-                                       >= blocks[-1][0] * blocks[-2][1]):
-                s, n, sx = blocks.pop()
-                blocks[-1][0] += s
-                blocks[-1][1] += n
-                blocks[-1][2] += sx
-        knots_x = np.array([sx / n for _, n, sx in blocks])
-        knots_y = np.array([(s + prior / 2) / (n + prior) for s, n, _ in blocks])
-        knots_y = np.maximum.accumulate(knots_y)  # shrinkage can break ties' order
+        knots, probability = calibration.isotonic(x, y, prior=prior)
         meta = {**(meta or {}), 'pairs': int(x.size), 'success_rate': float(y.mean())}
-        return cls(knots_x, knots_y, meta)
+        return cls(knots, probability, meta)
 
+    @classmethod
+    def fit_features(cls, values: dict, success, features=DEFAULT_FEATURES,
+                     l2_grid=(1e-4, 1e-3, 1e-2, 1e-1), folds: int = 5, seed: int = 0,
+                     prior: float = 1.0, meta: dict | None = None,
+                     min_per_class: int = 10) -> 'CalibrationMap':
+        """
+        Fit the index and its isotonic map on (features, 0/1 success) rows.
+
+        1. Each feature is clipped to its 1st..99th percentile (``low``, ``high``: a forecast
+           beyond what the fit saw is treated as the nearest one it saw) and standardised.
+        2. The index is a ridge logistic regression with ``FEATURES``' signs
+           (``training.calibration.fit_logistic``); its penalty is chosen from ``l2_grid`` by
+           ``folds``-fold cross-validated log loss.
+        3. The isotonic map (``training.calibration.isotonic``) is fitted on out-of-fold
+           scores, so that it calibrates the index as it scores rows it was not fitted on.
+
+        With fewer than ``min_per_class`` successes or failures the features are not fitted
+        (zero weights) and P is the shrunk success rate: a constant map.
+        """
+        features = tuple(features)
+        unknown = [f for f in features if f not in FEATURES]
+        if unknown or not features:
+            raise ValueError(f'unknown calibration feature(s) {unknown or "(none)"}: choose '
+                             f'from {", ".join(FEATURES)}')
+        X = np.stack([np.asarray(values[f], np.float64).ravel() for f in features], axis=1)
+        y = np.asarray(success, dtype=np.float64).ravel()
+        if X.shape[0] != y.size or y.size < 2:
+            raise ValueError(f'fitting needs >= 2 rows of features and successes, got '
+                             f'{X.shape[0]} and {y.size}')
+        if not np.all(np.isfinite(X)) or not np.all((y == 0) | (y == 1)):
+            raise ValueError('fitting needs finite features and 0/1 successes')
+        low, high = np.percentile(X, 1, axis=0), np.percentile(X, 99, axis=0)
+        clipped = np.clip(X, low, high)
+        mean, scale = clipped.mean(0), clipped.std(0)
+        constant = scale <= 1e-12 * np.maximum(1.0, np.abs(mean))
+        scale = np.where(constant, 1.0, scale)
+        Z = (clipped - mean) / scale
+        signs = np.array([FEATURES[f][0] for f in features], dtype=np.float64)
+        fitted = [f for f, c in zip(features, constant) if not c]
+        info = {'pairs': int(y.size), 'success_rate': float(y.mean())}
+        rng = np.random.default_rng(seed)
+        fold = rng.permutation(y.size) % max(2, int(folds))
+        successes = int(y.sum())
+        if min(successes, y.size - successes) < min_per_class or not fitted:
+            weight, bias = np.zeros(len(features)), 0.0
+            knots, probability = calibration.isotonic(np.zeros(1), [y.mean()],
+                                                      weights=[float(y.size)], prior=prior)
+            info.update({'index': f'constant: {successes} successes and '
+                                  f'{y.size - successes} failures are too few to fit '
+                                  f'features (< {min_per_class} of one)'})
+            return cls(knots, probability, {**(meta or {}), **info}, features, low, high,
+                       mean, scale, weight, bias)
+        Zf = Z[:, ~constant]
+        sf = signs[~constant]
+
+        def out_of_fold(l2):
+            scores = np.empty(y.size)
+            for k in range(int(fold.max()) + 1):
+                test = fold == k
+                w, b = calibration.fit_logistic(Zf[~test], y[~test], l2, sf)
+                scores[test] = Zf[test] @ w + b
+            return scores
+        cv = {}
+        for l2 in l2_grid:
+            scores = out_of_fold(l2)
+            cv[l2] = (calibration.log_loss(1 / (1 + np.exp(-scores)), y), scores)
+        best = min(cv, key=lambda k: cv[k][0])
+        w, bias = calibration.fit_logistic(Zf, y, best, sf)
+        weight = np.zeros(len(features))
+        weight[~constant] = w
+        knots, probability = calibration.isotonic(cv[best][1], y, prior=prior)
+        info.update({'l2': best, 'cv_log_loss': {f'{k:g}': round(v[0], 5)
+                                                 for k, v in cv.items()},
+                     'folds': int(fold.max()) + 1})
+        if constant.any():
+            info['constant_features'] = [f for f, c in zip(features, constant) if c]
+        return cls(knots, probability, {**(meta or {}), **info}, features, low, high, mean,
+                   scale, weight, bias)
+
+    # -- files ------------------------------------------------------------------------------
     def to_json(self) -> dict:
-        return {'format': CALIBRATION_FORMAT, 'feature': 'log_q',
-                'target': 'goal reached within an episode (any step)', **self.meta,
-                'log_q': self.log_q.tolist(), 'probability': self.probability.tolist()}
+        out = {'format': CALIBRATION_FORMAT,
+               'target': 'goal reached within an episode\'s length (any step) from the '
+                         'forecast\'s state',
+               'map': 'P = interp(score, score_knots, probability) (flat beyond the ends); '
+                      'score = bias + sum_f weight_f * (clip(x_f, low_f, high_f) - mean_f) / '
+                      'scale_f, or x_0 itself when weight is null',
+               **self.meta,
+               'features': list(self.features)}
+        finite = lambda a: [None if not math.isfinite(v) else v for v in a.tolist()]  # noqa
+        out.update({'low': finite(self.low), 'high': finite(self.high),
+                    'mean': self.mean.tolist(), 'scale': self.scale.tolist(),
+                    'weight': None if self.identity else self.weight.tolist(),
+                    'bias': self.bias,
+                    'score_knots': self.knots.tolist(), 'probability': self.probability.tolist()})
+        return out
 
     def save(self, path: str | Path) -> None:
         path = Path(path)
@@ -276,18 +485,43 @@ class CalibrationMap:
 
     @classmethod
     def load(cls, path: str | Path) -> 'CalibrationMap':
-        """Read a map; ValueError names the file and what is wrong with it."""
+        """
+        Read a map (this format or the first, log Q knots); ValueError says what is wrong.
+
+        A file of another format, or one that needs a feature this version does not compute,
+        is refused with the command that refits it.
+        """
         try:
             data = json.loads(Path(path).read_text())
         except (OSError, ValueError) as exc:
             raise ValueError(f'calibration map {path} is unreadable: {exc}') from None
-        if not isinstance(data, dict) or data.get('format') != CALIBRATION_FORMAT:
-            raise ValueError(f'calibration map {path} is not a {CALIBRATION_FORMAT} file')
-        meta = {k: v for k, v in data.items() if k not in ('log_q', 'probability', 'format')}
+        fmt = data.get('format') if isinstance(data, dict) else None
+        refit = REFIT.format(task=data.get('task', 'T') if isinstance(data, dict) else 'T')
+        if fmt not in (CALIBRATION_FORMAT, LEGACY_FORMAT):
+            raise ValueError(f'calibration map {path} is not a {CALIBRATION_FORMAT} (or '
+                             f'{LEGACY_FORMAT}) file (format {fmt!r}); refit it with '
+                             f'`{refit}`')
+        keys = {'format', 'log_q', 'score_knots', 'probability', 'features', 'low', 'high',
+                'mean', 'scale', 'weight', 'bias', 'map', 'feature'}
+        meta = {k: v for k, v in data.items() if k not in keys}
         try:
-            return cls(data['log_q'], data['probability'], meta)
+            if fmt == LEGACY_FORMAT:  # knots of log Q: the identity index
+                return cls(data['log_q'], data['probability'], {**meta, 'read_from': fmt})
+            unknown = [f for f in data['features'] if f not in FEATURES]
+            if unknown:
+                raise ValueError(f'it needs feature(s) {unknown} that this version does not '
+                                 f'compute (it computes {", ".join(FEATURES)}); refit it '
+                                 f'with `{refit}`')
+
+            def bound(values, inf):
+                return None if values is None else [inf if v is None else v for v in values]
+            return cls(data['score_knots'], data['probability'], meta, data['features'],
+                       bound(data.get('low'), -np.inf), bound(data.get('high'), np.inf),
+                       data.get('mean'), data.get('scale'), data.get('weight'),
+                       data.get('bias', 0.0))
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f'calibration map {path}: {exc}') from None
+            what = f'no {exc.args[0]!r}' if isinstance(exc, KeyError) else exc
+            raise ValueError(f'calibration map {path}: {what}') from None
 
 
 class ReachForecaster:
@@ -305,6 +539,10 @@ class ReachForecaster:
         self.goal_repr = None
         self.non_finite = 0
         self.prior = calibration.geometric_prior(critic.bins, self.gamma)
+        # Where relabelling copies state entries into the goal half (``goal_distance``).
+        self._relabel_to = np.asarray(spec.relabel_indices, dtype=np.int64)
+        self._relabel_from = np.asarray(spec.relabel_sources or spec.relabel_indices,
+                                        dtype=np.int64)
         if (critic.sa_in, critic.g_in) != (spec.state_dim + spec.action_dim, spec.state_dim):
             raise ForecastUnavailable(
                 f'critic input sizes {critic.sa_in}/{critic.g_in}, task {spec.name} needs '
@@ -318,9 +556,44 @@ class ReachForecaster:
         self.goal_repr = self.fold(goal)
 
     def fold(self, goal: np.ndarray):
-        """Return what ``forecast`` needs of one goal (``NumpyCritic.fold_goal``)."""
+        """
+        Return what ``forecast`` needs of one goal: ``NumpyCritic.fold_goal`` and the distance.
+
+        ``goal_from_state(s) - goal`` is ``gap0 + scatter(s[sources])`` (relabelling copies
+        state entries into the goal half and adds a constant offset), so the map's
+        ``goal_distance`` is sqrt(c + |s[sources] + gap0[indices]|^2) with the rest of the
+        gap (c) folded here once per goal: a step then costs ~2 us instead of ~12 us of
+        ``goal_from_state``.
+        """
+        goal = np.asarray(goal, dtype=np.float64).ravel()
         with np.errstate(all='ignore'):
-            return self.critic.fold_goal(self.critic.encode_goal(goal)[0])
+            folded = self.critic.fold_goal(self.critic.encode_goal(goal)[0])
+        gap0 = self.spec.goal_from_state(np.zeros(self.spec.state_dim)) - goal
+        rest = np.ones(gap0.size, dtype=bool)
+        rest[self._relabel_to] = False
+        return (*folded, goal, float(gap0[rest] @ gap0[rest]), gap0[self._relabel_to])
+
+    def goal_distance(self, state, folded) -> float:
+        """Return the ``goal_distance`` feature of one state for a ``fold``ed goal."""
+        gap = np.asarray(state, dtype=np.float64)[self._relabel_from] + folded[4]
+        return math.sqrt(folded[3] + float(gap @ gap))
+
+    def _probability_one(self, state, folded, dist, expected, p50, p90, log_q) -> float:
+        values = []
+        for name in self.calibration.features:
+            if name == 'log_q':
+                values.append(log_q)
+            elif name == 'goal_distance':
+                values.append(self.goal_distance(state, folded))
+            elif name == 'expected_steps':
+                values.append(expected)
+            elif name == 'catch_all':
+                values.append(float(dist[-1]))
+            elif name == 'p50_steps':
+                values.append(float(p50))
+            else:  # p90_steps (CalibrationMap admits only FEATURES)
+                values.append(float(p90))
+        return self.calibration.probability_one(values)
 
     def forecast(self, state, action, goal=None) -> Forecast | None:
         """Forecast for (state, action) and the goal of ``set_goal`` (or a ``fold``ed one)."""
@@ -338,15 +611,22 @@ class ReachForecaster:
             return None
         probability = None
         if self.calibration is not None:
-            probability = float(self.calibration(log_q[0]))
+            probability = self._probability_one(state, folded, dist[0], float(expected[0]),
+                                                int(p50[0]), int(p90[0]), float(log_q[0]))
         return Forecast(dist[0], float(expected[0]), int(p50[0]), int(p90[0]),
                         float(log_q[0]), probability, float(self.spec.control_dt))
+
+    def features(self, states, goals, summary) -> dict:
+        """``forecast_features`` of N rows from ``summarise``'s output for them."""
+        return forecast_features(self.spec, *summary, states, goals)
 
     def batch(self, states, actions, goals):
         """``summarise`` of N (state, action, goal) rows (for evaluation), and P(reach)."""
         logits = self.critic.logits(states, actions, self.critic.encode_goal(goals))
         out = summarise(logits, self.gamma)
-        probability = self.calibration(out[-1]) if self.calibration is not None else None
+        probability = None
+        if self.calibration is not None:
+            probability = self.calibration.predict(self.features(states, goals, out))
         return (*out, probability)
 
 

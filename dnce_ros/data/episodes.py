@@ -122,6 +122,10 @@ class EpisodeAssembler:
 
     # -- input ----------------------------------------------------------------------------
     def _vector(self, values, size: int, what: str) -> np.ndarray | None:
+        # The length first: a garbage message of 10^6 values is refused before it is copied.
+        if (values.size if isinstance(values, np.ndarray) else len(values)) != size:
+            self.counts[f'bad_{what}s'] += 1
+            return None
         array = np.asarray(values, dtype=np.float64).reshape(-1)
         if array.shape != (size,) or not np.all(np.isfinite(array)):
             self.counts[f'bad_{what}s'] += 1

@@ -577,6 +577,7 @@ class LearnerNode(Node):
 
 
 def main(args=None):
+    wire.bound_message_memory()  # before the middleware starts
     rclpy.init(args=args)
     try:
         node = LearnerNode()

@@ -47,7 +47,7 @@ from std_msgs.msg import Bool, Float64, String
 from std_srvs.srv import Trigger
 
 from sim_bridge import health, wire
-from sim_bridge.executor import ControlPath, spin
+from sim_bridge.executor import ControlPath, flush, init_for_clean_stop, spin
 from sim_bridge.parameters import describe
 from sim_bridge.problem_log import ProblemLog
 from sim_bridge.tasks import get_spec
@@ -93,6 +93,11 @@ class PolicyNode(LifecycleNode):
         p('goal_timeout_steps', 0, describe(
             'States after which an unreached goal is timed_out; 0 = the task episode length '
             '(runtime).', read_only=False, low=0, high=10**7))
+        p('final_approach_radius', 0.05, describe(
+            'Within this distance (m) of the goal the last leg is a straight step onto it '
+            '(tasks whose goal point is the end effector: fetch_reach, the maze); 0 = the '
+            'learned policy alone. Off while training (runtime).', read_only=False, low=0.0,
+            high=10.0))
         p('max_speed', 1.0, describe('cmd_twist speed limit in m/s (runtime).',
                                      read_only=False, low=0.0, high=10.0))
         p('workspace_min', Parameter.Type.DOUBLE_ARRAY, describe(
@@ -117,6 +122,8 @@ class PolicyNode(LifecycleNode):
         self.report_bad_goal = ProblemLog(lambda text: self.get_logger().warning(text))
         # Accepted goals and their outcomes too: a goal flood must not flood the log.
         self.report_goal = ProblemLog(lambda text: self.get_logger().info(text))
+        # Every change of stop, each kind at most once a second with the count (a stop flood).
+        self.report_stop = ProblemLog(lambda text: self.get_logger().warning(text))
         self.diag_pub = self.create_publisher(DiagnosticArray, wire.DIAGNOSTICS_TOPIC,
                                               wire.DIAGNOSTICS_QOS)
         self.create_timer(1.0, self.publish_diagnostics,
@@ -165,7 +172,7 @@ class PolicyNode(LifecycleNode):
         self.training = self.param('training')
         self.controller = PolicyController(
             spec, actor, self.param('deterministic') and not self.training, self.param('seed'),
-            workspace, self.param('goal_timeout_steps'))
+            workspace, self.param('goal_timeout_steps'), self._final_approach_radius())
         try:
             self.observer = (StandardTopicsObserver(spec) if source == 'standard_topics'
                              else None)
@@ -183,20 +190,28 @@ class PolicyNode(LifecycleNode):
         self.gripper_pub = control.create_publisher(Float64, 'gripper_command',
                                                     wire.CONTROL_QOS)
         self.outcome_pub = pub(DiagnosticArray, 'goal_outcome', wire.EVENT_QOS)
+        # Refused files through a ProblemLog: anyone may publish paths on policy_update.
         self.updates = ActorUpdates(lambda p: load_actor(p, spec, device),
-                                    self.get_logger().info, self.get_logger().warning)
+                                    self.get_logger().info,
+                                    ProblemLog(lambda text: self.get_logger().warning(text)))
         sub(String, 'policy_update', lambda m: self.updates.request(m.data), wire.UPDATE_QOS)
         if self.training:
             sub(Bool, 'collect', self.guarded(lambda m: self.action_pub.set_open(m.data)),
                 wire.UPDATE_QOS)
-        self._entities.append(wire.AnyQosSubscription(self, PoseStamped, 'goal',
-                                                      self.guarded(self.on_goal)))
+        # Goals are taken on the control path's thread, and subscribed before the states:
+        # the sim publishes an episode's goal just before its first observation, and one
+        # executor takes the ready subscriptions in creation order, so that observation is
+        # answered for its own goal, not the previous one (a separate goal thread lost this
+        # race in 4 of 191 episodes). These die with the control node.
+        self.goal_sub = wire.AnyQosSubscription(control, PoseStamped, 'goal',
+                                                self.guarded(self.on_goal))
         self._entities.append(wire.AnyQosSubscription(self, Bool, 'stop',
                                                       self.guarded(self.on_stop)))
         self.pairer = None
         if spec.is_image:
             self.pairer, self.image_states = StampPairer(), {}
-            sub(Image, 'goal_image', self.guarded(self.on_goal_image), wire.GOAL_QOS)
+            control.create_subscription(Image, 'goal_image', self.guarded(self.on_goal_image),
+                                        wire.GOAL_QOS)
             control.create_subscription(Image, 'camera/image_raw', self.guarded(self.on_image),
                                         wire.STATE_QOS)
         if self.observer is not None:
@@ -253,6 +268,16 @@ class PolicyNode(LifecycleNode):
         self.controller = None
         self._rejected_reported = 0
 
+    def destroy_node(self) -> None:
+        # The control path's executor thread, the forecast worker and the actor loader end
+        # before the node goes: a thread still inside rcl when the process exits aborts it
+        # ("terminate called without an active exception", exit -6 after Ctrl-C).
+        self.active = False
+        if rclpy.ok(context=self.context):  # the last actions reach recorders and the learner
+            flush([self] + ([self.control.node] if getattr(self, 'control', None) else []))
+        self._release()
+        super().destroy_node()
+
     def on_activate(self, state) -> TransitionCallbackReturn:
         self.active = True
         self.get_logger().info('active: answering observations')
@@ -286,6 +311,11 @@ class PolicyNode(LifecycleNode):
         return Workspace.around_goals(spec, self.param('max_speed') if speed is None
                                       else speed, low=low or (), high=high or ())
 
+    def _final_approach_radius(self, value: float | None = None) -> float:
+        # Training collects the actor's own actions: a scripted last leg would be off-policy.
+        value = self.param('final_approach_radius') if value is None else value
+        return 0.0 if self.training else float(value)
+
     def _check_parameters(self, params):
         # Types, ranges and read-only come from the descriptors; the box needs both corners.
         new = {p.name: p.value for p in params}
@@ -313,6 +343,8 @@ class PolicyNode(LifecycleNode):
                 c.policy.deterministic = bool(p.value) and not self.training
             elif p.name == 'goal_timeout_steps':
                 c.tracker.timeout_steps = p.value
+            elif p.name == 'final_approach_radius':
+                c.final_approach_radius = self._final_approach_radius(p.value)
             elif p.name in ('max_speed', 'workspace_min', 'workspace_max'):
                 c.workspace = self._workspace(self.spec)
             elif p.name == 'checkpoint':
@@ -325,25 +357,29 @@ class PolicyNode(LifecycleNode):
             if not self.forecast.check_goal(position):
                 self.controller.reject('goal_unreachable')
                 return
-            replaced = self.controller.set_goal(position)
+            started = self.controller.set_goal(position, wire.stamp_key(msg.header.stamp))
         except ValueError as exc:
             self.controller.reject('goal')
             self.report_bad_goal(f'goal rejected, keeping the previous one: {exc}')
             return
-        self.publish_outcome(replaced)
-        self.forecast.new_goal(position, msg.header.stamp)
-        self.report_goal(f'new goal {position.round(3).tolist()}')
+        if started is not None:
+            self.goal_started(started, msg.header.stamp)
+
+    def goal_started(self, started, stamp) -> None:
+        self.publish_outcome(started.replaced)
+        self.forecast.new_goal(started.position, stamp)
+        self.report_goal(f'new goal {started.position.round(3).tolist()}')
 
     def on_stop(self, msg: Bool) -> None:
         if bool(msg.data) == self.controller.stopped:
             return
         self.controller.stopped = bool(msg.data)
         if self.controller.stopped:
-            self.get_logger().warning('stop: every command is zero until stop is released')
+            self.report_stop('stop: every command is zero until stop is released')
             self.publish_command(self.controller.zero(), self.get_clock().now().to_msg(),
                                  action=False)
         else:
-            self.get_logger().info('stop released')
+            self.report_stop('stop released')
 
     def on_cancel(self, request, response):
         outcome = self.controller.cancel()
@@ -399,6 +435,8 @@ class PolicyNode(LifecycleNode):
             self.get_logger().info('observation received but no goal yet',
                                    throttle_duration_sec=5.0)
             return
+        if command.started is not None:  # a goal that waited for this observation's time
+            self.goal_started(command.started, stamp)
         self.publish_command(command, stamp)
         c.actions.tick(None if started is None else time.perf_counter() - started)
         self.forecast.after_action(state, command.action, stamp)
@@ -532,7 +570,8 @@ def startup_failed(node, text: str) -> None:
 
 
 def main(args=None):
-    rclpy.init(args=args)
+    wire.bound_message_memory()  # before the middleware starts
+    init_for_clean_stop(args)
     try:
         node = PolicyNode()
     except ParameterException as exc:

@@ -10,10 +10,12 @@ makes an equivalent bag.
 """
 from __future__ import annotations
 
+import signal
 import sys
 import time
 
 import rclpy
+import rclpy.executors
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
@@ -22,6 +24,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from sim_bridge import wire
+from sim_bridge.executor import init_for_clean_stop
 from dnce_ros.data.bag_topics import learner_topics, robot_namespaces
 from dnce_ros.data.bag_writer import BagWriter
 
@@ -71,13 +74,36 @@ class RecorderNode(Node):
         self.diagnostics_pub.publish(wire.diagnostics_message(
             [status], self.get_clock().now().to_msg()))
 
+    def drain(self, quiet_s: float = 0.3, limit_s: float = 10.0) -> None:
+        """
+        Write what the readers still hold, until nothing arrives for ``quiet_s``.
+
+        On a loaded machine the recorder runs behind its publishers: at a stop, thousands of
+        samples can wait in its readers (INGEST_QOS keeps 10 000), and closing at once would
+        drop them silently (measured: 30 episodes recorded as 0 to 16).
+        """
+        executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
+        executor.add_node(self)
+        deadline, quiet_since = time.monotonic() + limit_s, time.monotonic()
+        try:
+            while time.monotonic() < deadline and time.monotonic() - quiet_since < quiet_s:
+                before = sum(self.writer.counts.values())
+                executor.spin_once(timeout_sec=0.05)
+                if sum(self.writer.counts.values()) != before:
+                    quiet_since = time.monotonic()
+        finally:
+            executor.remove_node(self)
+
     def close(self) -> dict:
         self.writer.close()
         return dict(self.writer.counts)
 
 
 def main(args=None):
-    rclpy.init(args=args)
+    wire.bound_message_memory()  # before the middleware starts
+    # SIGINT / SIGTERM interrupt the spin but leave the middleware up, so what the readers
+    # still hold is written before the bag is closed.
+    init_for_clean_stop(args)
     try:
         node = RecorderNode()
     except (ValueError, OSError) as exc:
@@ -95,6 +121,12 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the bag
+        try:
+            if rclpy.ok(context=node.context):
+                node.drain()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
         counts = node.close()
         print(f'bag_recorder: wrote {sum(counts.values())} messages', file=sys.stderr)
         node.destroy_node()

@@ -17,6 +17,7 @@ import signal
 import time
 from pathlib import Path
 
+from dnce_ros.orchestration.logs import LOG_BACKUPS, LOG_MAX_BYTES
 from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
 
 
@@ -102,8 +103,14 @@ def run_learning(task: str = 'fetch_reach', robots: int = 4, steps: int = 20_000
                  eval_every: int | None = None, eval_episodes: int | None = None,
                  overrides: dict | None = None, record: str = '', storage: str = 'mcap',
                  log_dir=None, until: float | None = None, timeout: float = 3600.0,
-                 progress=None) -> dict:
-    """Run the whole loop until ``steps`` env steps (or eval success >= ``until``)."""
+                 progress=None, log_max_bytes: int = LOG_MAX_BYTES,
+                 log_backups: int = LOG_BACKUPS) -> dict:
+    """
+    Run the whole loop until ``steps`` env steps (or eval success >= ``until``).
+
+    Each node's output goes to ``log_dir`` (default ``out_dir/logs``), in files that roll at
+    ``log_max_bytes`` with ``log_backups`` older ones kept (``orchestration.logs``).
+    """
     out_dir = Path(out_dir).resolve()
     if (out_dir / 'checkpoint.safetensors').exists():
         raise FileExistsError(f'{out_dir} holds a previous run; choose a new --out')
@@ -112,7 +119,8 @@ def run_learning(task: str = 'fetch_reach', robots: int = 4, steps: int = 20_000
     env = ros_environment()
     env.setdefault('OMP_NUM_THREADS', '1')
     started = time.perf_counter()
-    with stop_children_on_sigterm(), ProcessGroup() as group:
+    with stop_children_on_sigterm(), \
+            ProcessGroup(log_max_bytes, log_backups) as group:
         learner = start_learner(
             group, out_dir, env, log_dir, task=task, robots=robots, config=config, seed=seed,
             total_env_steps=steps, exit_when_done=True, resume=False, eval_every=eval_every,

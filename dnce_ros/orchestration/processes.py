@@ -8,6 +8,9 @@ import sys
 import time
 from pathlib import Path
 
+from dnce_ros.orchestration.logs import (LOG_BACKUPS, LOG_MAX_BYTES, OutputPump, RollingLog,
+                                         log_files)
+
 # Executable name -> module, so children run with this interpreter whether or not the
 # console scripts are on PATH.
 MODULES = {'sim_bridge': 'sim_bridge.node', 'policy_node': 'dnce_ros.nodes.policy_node',
@@ -58,27 +61,52 @@ def node_command(executable: str, params: dict | None = None, namespace: str = '
 
 
 class NodeProcess:
+    """
+    A node as a child process; with ``log_dir``, its output in ``<log_dir>/<name>.log``.
+
+    That file rolls (``dnce_ros.orchestration.logs``): at most ``log_max_bytes`` each, with
+    ``log_backups`` older files, so hours of output stay bounded on disk. ROS's own copy of
+    the node's log in ``~/.ros/log`` (one file per process that never rolls) is switched off
+    for such a child (``--disable-external-lib-logs``): its output is in the rolling file.
+    Without ``log_dir`` the output is discarded and ROS's defaults apply.
+    """
+
     def __init__(self, executable: str, params: dict | None = None, namespace: str = '',
                  env: dict | None = None, log_dir: Path | None = None,
-                 extra_args: list[str] | None = None):
+                 extra_args: list[str] | None = None, log_max_bytes: int = LOG_MAX_BYTES,
+                 log_backups: int = LOG_BACKUPS):
         self.name = executable + (namespace.replace('/', '_') if namespace else '')
         cmd = node_command(executable, params, namespace, extra_args)
         self.log_path = None
-        out = subprocess.DEVNULL
-        if log_dir is not None:
-            log_dir.mkdir(parents=True, exist_ok=True)
-            self.log_path = log_dir / f'{self.name}.log'
-            out = open(self.log_path, 'w')
-        self.proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT,
+        self.log = self._pump = None
+        if log_dir is None:
+            self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
+                                         stderr=subprocess.STDOUT, start_new_session=True)
+            return
+        log_dir = Path(log_dir)
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.log_path = log_dir / f'{self.name}.log'
+        self.log = RollingLog(self.log_path, log_max_bytes, log_backups)
+        self.proc = subprocess.Popen(cmd + ['--disable-external-lib-logs'], env=env,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                      start_new_session=True)
+        self._pump = OutputPump(self.proc.stdout, self.log)
 
     def alive(self) -> bool:
         return self.proc.poll() is None
 
     def log_tail(self, lines: int = 15) -> str:
-        if self.log_path is None or not self.log_path.exists():
+        """Return the last ``lines`` of the output (from the rolled files too where needed)."""
+        if self.log_path is None:
             return ''
-        return '\n'.join(self.log_path.read_text(errors='replace').splitlines()[-lines:])
+        if self._pump is not None and not self.alive():
+            self._pump.join(2.0)  # what it wrote before it died is in the file
+        tail: list[str] = []
+        for path in reversed(log_files(self.log_path, self.log.backups)):
+            tail = path.read_text(errors='replace').splitlines() + tail
+            if len(tail) >= lines:
+                break
+        return '\n'.join(tail[-lines:])
 
     def stop(self, timeout: float = 5.0) -> int:
         """SIGINT (a clean rclpy shutdown), then SIGTERM, then SIGKILL."""
@@ -91,6 +119,8 @@ class NodeProcess:
                 self.proc.wait(wait)
             except subprocess.TimeoutExpired:
                 continue
+        if self._pump is not None:
+            self._pump.join(5.0)  # the output is all in the log once stop returns
         return self.proc.returncode
 
 
@@ -99,12 +129,19 @@ class ChildDied(RuntimeError):
 
 
 class ProcessGroup:
-    """Children that must all stay alive; ``check`` raises ChildDied naming the one that died."""
+    """
+    Children that must all stay alive; ``check`` raises ChildDied naming the one that died.
 
-    def __init__(self):
+    ``log_max_bytes`` and ``log_backups`` are the rolling-log bounds of every child it starts.
+    """
+
+    def __init__(self, log_max_bytes: int = LOG_MAX_BYTES, log_backups: int = LOG_BACKUPS):
         self.children: list[NodeProcess] = []
+        self.log_max_bytes, self.log_backups = log_max_bytes, log_backups
 
     def start(self, *args, **kwargs) -> NodeProcess:
+        kwargs.setdefault('log_max_bytes', self.log_max_bytes)
+        kwargs.setdefault('log_backups', self.log_backups)
         child = NodeProcess(*args, **kwargs)
         self.children.append(child)
         return child
