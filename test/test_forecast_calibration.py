@@ -10,6 +10,7 @@ from dnce_ros.control.policy import default_checkpoint
 from sim_bridge.tasks import get_spec
 from training import checkpoint as ckpt
 from training.calibration import reliability
+from test_forecast import FakeNode
 
 MAZE = get_spec('maze2d_stochastic')
 # P(reach) = sigmoid(0.4 + 1.2 log Q - 0.6 distance): a logistic in two features.
@@ -166,31 +167,6 @@ def test_the_shipped_maps_load_and_describe_their_checkpoints():
             f'dnce forecast --task {task} --calibrate')
 
 
-class FakeNode:
-    """What policy_node's ReachForecastOutlet needs, without ROS."""
-
-    def __init__(self):
-        import logging
-        self.params = {'forecast_every': 1, 'reject_unreachable': True,
-                       'min_reach_probability': 0.5}
-        self.published = {}
-        self.log = logging.getLogger('fake_maze_policy_node')
-
-    def get_parameter(self, name):
-        return type('P', (), {'value': self.params[name]})()
-
-    def get_logger(self):
-        return self.log
-
-    def create_publisher(self, msg_type, topic, qos):
-        box = self.published.setdefault(topic, [])
-        return type('Pub', (), {'publish': lambda _self, msg: box.append(msg)})()
-
-    def get_clock(self):
-        from rclpy.clock import Clock
-        return Clock()
-
-
 def test_policy_nodes_forecast_path_publishes_the_maps_probability(tmp_path):
     import time
 
@@ -203,7 +179,7 @@ def test_policy_nodes_forecast_path_publishes_the_maps_probability(tmp_path):
                       ('log_q', 'goal_distance'), mean=[0.0, 3.0], scale=[1.0, 1.0],
                       weight=[0.0, -1.0]).save(fc.calibration_path(path))
     actor = load_actor(path, MAZE)
-    node = FakeNode()
+    node = FakeNode(reject_unreachable=True)
     outlet = ReachForecastOutlet(node, MAZE, path, lambda obs: actor(obs, True))
     try:
         state = np.array([1.5, 1.5])

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from dnce_ros.control.policy import GoalReachingPolicy, NumpyActor, default_checkpoint, load_actor
-from sim_bridge.tasks import get_spec
+from sim_bridge.tasks import TASKS, get_spec
 from training import checkpoint
 from training.networks import TanhGaussianActor
 
@@ -62,10 +62,12 @@ def test_checkpoint_with_wrong_sizes_is_refused(tmp_path):
         load_actor(tmp_path / 'a.safetensors', SPEC)
 
 
-def test_shipped_checkpoint_loads_for_fetch_reach():
-    actor = load_actor(default_checkpoint('fetch_reach'), SPEC)
-    action = actor(np.zeros((1, SPEC.obs_dim)), True)
-    assert action.shape == (1, SPEC.action_dim)
+@pytest.mark.parametrize('task', [t for t in TASKS if not get_spec(t).is_image])
+def test_every_state_task_ships_a_checkpoint_for_policy_node(task):
+    spec = get_spec(task)
+    actor = load_actor(default_checkpoint(task), spec)  # refused if trained for another task
+    action = actor(np.zeros((1, spec.obs_dim)), True)
+    assert action.shape == (1, spec.action_dim) and np.all(np.isfinite(action))
 
 
 def test_policy_keeps_previous_goal_when_a_bad_one_arrives(tmp_path):
