@@ -175,6 +175,13 @@ def test_demo_without_a_checkpoint_stops_before_starting_anything(capsys):
     assert 'does not exist' in capsys.readouterr().err
 
 
+def test_demo_of_a_task_that_ships_no_checkpoint_names_the_command_that_trains_one(capsys):
+    assert dnce_main(['demo', '--task', 'fetch_reach_image']) == 2  # image tasks ship none
+    err = capsys.readouterr().err
+    assert 'no checkpoint ships for task fetch_reach_image' in err
+    assert 'dnce train --task fetch_reach_image' in err
+
+
 def test_demo_with_an_unwritable_record_path_stops_before_starting_anything(capsys):
     assert dnce_main(['demo', '--record', '/nonexistent/dir/run.gif']) == 2
     assert 'directory /nonexistent/dir does not exist' in capsys.readouterr().err
