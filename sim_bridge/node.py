@@ -219,7 +219,7 @@ class SimBridgeNode(Node):
             self.goal_image_pub.publish(wire.image_message(self.session.goal_image(), stamp))
 
     def after_reset(self) -> None:
-        # Waiting for a goal, the env holds a placeholder goal of its own: no frame of it;
+        # Waiting for a goal, the env still holds the goal its reset drew: no frame of it;
         # on_goal captures the same state with the commanded goal.
         if self.recorder is not None and self.session.running:
             self.recorder.capture()

@@ -73,6 +73,23 @@ class Watcher:
         self.goal_pub.publish(wire.pose_message(goal, wire.time_from_seconds(0)))
 
 
+def _kill_mid_episode(watcher, group, child) -> int:
+    """Send a goal, let 60 steps run, SIGKILL ``child``, watch 1 s; return the steps by then."""
+    wait_until(lambda: watcher.graph_ready(), 60.0, watcher.spin, group,
+               'sim_bridge and policy_node')
+    watcher.send_goal()
+    wait_until(lambda: len(watcher.stamps) > 60, 60.0, watcher.spin, group,
+               'the episode to run')
+    os.kill(child.proc.pid, signal.SIGKILL)
+    child.proc.wait(10)
+    group.children.remove(child)
+    killed_at = len(watcher.stamps)
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        watcher.spin()
+    return killed_at
+
+
 def test_a_killed_policy_node_is_replaced_and_the_lockstep_episode_completes(tmp_path, ros):
     env = ros_environment()
     watcher = Watcher()
@@ -80,18 +97,7 @@ def test_a_killed_policy_node_is_replaced_and_the_lockstep_episode_completes(tmp
         sim = group.start('sim_bridge', LONG, env=env, log_dir=tmp_path)
         first = group.start('policy_node', {'task': 'fetch_reach'}, env=env,
                             log_dir=tmp_path / 'first')
-        wait_until(lambda: watcher.graph_ready(), 60.0, watcher.spin, group,
-                   'sim_bridge and policy_node')
-        watcher.send_goal()
-        wait_until(lambda: len(watcher.stamps) > 60, 60.0, watcher.spin, group,
-                   'the episode to run')
-        os.kill(first.proc.pid, signal.SIGKILL)
-        first.proc.wait(10)
-        group.children.remove(first)
-        killed_at = len(watcher.stamps)
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            watcher.spin()
+        killed_at = _kill_mid_episode(watcher, group, first)
         stalled = len(watcher.stamps)
         assert stalled - killed_at <= 2, 'the sim must wait for an answer, not run on'
         assert sim.alive() and not watcher.ends
@@ -109,17 +115,7 @@ def test_policy_node_outlives_a_killed_sim_and_drives_the_next_one_at_once(tmp_p
     with ProcessGroup() as group:
         sim = group.start('sim_bridge', LONG, env=env, log_dir=tmp_path / 'first')
         policy = group.start('policy_node', {'task': 'fetch_reach'}, env=env, log_dir=tmp_path)
-        wait_until(lambda: watcher.graph_ready(), 60.0, watcher.spin, group,
-                   'sim_bridge and policy_node')
-        watcher.send_goal()
-        wait_until(lambda: len(watcher.stamps) > 60, 60.0, watcher.spin, group,
-                   'the episode to run')
-        os.kill(sim.proc.pid, signal.SIGKILL)
-        sim.proc.wait(10)
-        group.children.remove(sim)
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            watcher.spin()
+        _kill_mid_episode(watcher, group, sim)
         assert policy.alive()
         # The new sim takes the latched goal and is driven to it (it ends on success).
         group.start('sim_bridge', {'task': 'fetch_reach', 'seed': 4}, env=env,

@@ -67,6 +67,15 @@ def grad_norm(parameters) -> float:
     return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads))).item()
 
 
+def descend(optimizer: torch.optim.Optimizer, loss: torch.Tensor, module) -> float:
+    """One gradient step of ``optimizer`` on ``loss``; return ``module``'s gradient norm."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = grad_norm(module.parameters())
+    optimizer.step()
+    return norm
+
+
 class Agent:
     def __init__(self, spec: TaskSpec, config: TrainConfig, device: torch.device,
                  generator: torch.Generator | None = None):
@@ -257,10 +266,8 @@ class Agent:
         metrics: dict[str, float] = {}
         if self.critic is not None:
             critic_loss, metrics = getattr(self, '_critic_' + self.algo.family)(b)
-            self.critic_optimizer.zero_grad(set_to_none=True)
-            critic_loss.backward()
-            metrics['critic_grad_norm'] = grad_norm(self.critic.parameters())
-            self.critic_optimizer.step()
+            metrics['critic_grad_norm'] = descend(self.critic_optimizer, critic_loss,
+                                                  self.critic)
             metrics['critic_loss'] = critic_loss.item()
         # TD3's delayed policy updates: the actor and the targets move on every
         # policy_delay-th update (the 2nd, 4th, ... for 2, as the reference code).
@@ -390,10 +397,7 @@ class Agent:
             score = self._actor_score(b['state'], action, goal)
         alpha = self.alpha
         actor_loss = losses.goal_conditioned_actor_loss(score, log_prob, alpha)
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        norm = grad_norm(self.actor.parameters())
-        self.actor_optimizer.step()
+        norm = descend(self.actor_optimizer, actor_loss, self.actor)
         metrics = {'actor_loss': actor_loss.item(), 'entropy': -log_prob.mean().item(),
                    'actor_grad_norm': norm}
         if self.log_alpha is not None:
@@ -417,10 +421,7 @@ class Agent:
         with frozen(self.critic):
             q1 = self.critic.q1_value(b['state'], action, b['goal'])
         actor_loss = losses.deterministic_actor_loss(q1)
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        norm = grad_norm(self.actor.parameters())
-        self.actor_optimizer.step()
+        norm = descend(self.actor_optimizer, actor_loss, self.actor)
         return {'actor_loss': actor_loss.item(), 'actor_grad_norm': norm}
 
     def _actor_supervised(self, b) -> dict[str, float]:
@@ -432,10 +433,7 @@ class Agent:
         """
         mean, log_std = self.actor.distribution(self.policy_obs(b['state'], b['goal']))
         actor_loss = losses.gcsl_loss(mean, log_std, b['action'])
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        norm = grad_norm(self.actor.parameters())
-        self.actor_optimizer.step()
+        norm = descend(self.actor_optimizer, actor_loss, self.actor)
         with torch.no_grad():
             noise = torch.randn(mean.shape, dtype=mean.dtype, generator=self.generator)
             log_prob = squashed_gaussian(mean, log_std, noise.to(mean.device))[1]

@@ -456,14 +456,7 @@ def forecast_latency(task: str, rounds: int = 1000, checkpoint: str = '', warmup
                 # has three round trips to finish, as a lockstep sim step gives it).
                 for t in order[i % 4:] + order[:i % 4]:
                     stamp_ns += 1000
-                    stamp = wire.time_from_seconds(stamp_ns * 1e-9)
-                    key = wire.stamp_key(stamp)
-                    msg = wire.vector_message(state, spec.state_labels, stamp)
-                    start = time.perf_counter_ns()
-                    client.obs_pubs[t].publish(msg)
-                    wait_until(lambda: key in client.replies, 10.0, spin, group,
-                               f'a reply from {t}')
-                    took = client.replies.pop(key) - start
+                    took = client.time_reply(t, state, spec.state_labels, stamp_ns, group, spin)
                     if i >= warmup:
                         rtt[t].append(took)
             end = time.monotonic() + 3.0  # /diagnostics comes once a second

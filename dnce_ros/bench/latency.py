@@ -49,6 +49,17 @@ class RoundTripClient(Node):
     def on_action(self, msg):
         self.replies[wire.stamp_key(msg.header.stamp)] = time.perf_counter_ns()
 
+    def time_reply(self, target: str, state, labels, stamp_ns: int, group, spin=None) -> int:
+        """Send ``target`` one observation stamped ``stamp_ns``; return ns until its action."""
+        stamp = wire.time_from_seconds(stamp_ns * 1e-9)
+        key = wire.stamp_key(stamp)
+        msg = wire.vector_message(state, labels, stamp)
+        start = time.perf_counter_ns()
+        self.obs_pubs[target].publish(msg)
+        wait_until(lambda: key in self.replies, 10.0, spin or self.spin, group,
+                   f'a reply from {target}')
+        return self.replies.pop(key) - start
+
     def spin(self, seconds: float) -> None:
         # One executor for the whole run: rclpy.spin_once(node) adds the node to the global
         # executor and removes it again on every call, which every round trip would include.
@@ -112,14 +123,7 @@ def _round_trips(client, group, spec, targets, rounds, warmup, pids):
                 took = bare_reply[0] - start
             else:
                 stamp_ns += 1000
-                stamp = wire.time_from_seconds(stamp_ns * 1e-9)
-                key = wire.stamp_key(stamp)
-                msg = wire.vector_message(state, spec.state_labels, stamp)
-                start = time.perf_counter_ns()
-                client.obs_pubs[t].publish(msg)
-                wait_until(lambda: key in client.replies, 10.0, client.spin, group,
-                           f'a reply from {t}')
-                took = client.replies.pop(key) - start
+                took = client.time_reply(t, state, spec.state_labels, stamp_ns, group)
             if i >= warmup:
                 rtt[t].append(took)
     # CPU per answer of each responder: on a loaded machine wall times follow the load, the

@@ -14,8 +14,9 @@ import numpy as np
 
 from sim_bridge import health
 from sim_bridge.tasks import TaskSpec
-from dnce_ros.control.commands import (GoalOutcome, GoalTracker, Workspace, ee_position_of,
-                                       final_approach, twist_command)
+from dnce_ros.control.commands import (GoalOutcome, GoalTracker, Workspace,
+                                       approaches_directly, ee_position_of, final_approach,
+                                       twist_command)
 from dnce_ros.control.policy import GoalReachingPolicy
 
 
@@ -53,6 +54,7 @@ class PolicyController:
                  final_approach_radius: float = 0.0):
         self.spec = spec
         self.final_approach_radius = final_approach_radius
+        self.approaches_directly = approaches_directly(spec)  # a task fact: once, not per step
         self.policy = GoalReachingPolicy(spec, actor, deterministic, seed)
         self.tracker = GoalTracker(spec, timeout_steps)
         self.workspace = workspace
@@ -130,7 +132,7 @@ class PolicyController:
         outcome = None if self.spec.is_image and state is None \
             else self.tracker.observe(state, key)
         action = self.policy.act(state if actor_input is None else actor_input)
-        if state is not None:
+        if state is not None and self.approaches_directly:
             action = final_approach(self.spec, action, state, self.policy.goal_position,
                                     self.final_approach_radius)
         if self.stopped:
