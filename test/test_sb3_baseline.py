@@ -48,3 +48,24 @@ def test_a_short_run_updates_and_writes_dnce_trains_columns(tmp_path):
 def test_bad_input_is_refused(argv, message, capsys, tmp_path):
     assert dnce_main(['baseline', 'sb3_sac_her', '--out', str(tmp_path), *argv]) == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('task', ['fetch_push', 'sawyer_push'])
+def test_the_reward_agrees_with_the_envs_success_along_a_rollout(task):
+    # Object goals (push) and offset goal slots (sawyer) must give the env's own verdict,
+    # also a millimetre either side of the threshold.
+    env = HerGoalEnv(task)
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    radius = env.spec_.success_threshold
+    verdicts = []
+    for _ in range(20):
+        env.step(rng.uniform(-1, 1, env.action_space.shape))
+        point = env.task.goal_point_position()
+        for gap in (0.0, radius - 1e-3, radius + 1e-3, 0.2):
+            env.task.set_goal_position(point + [gap, 0.0, 0.0])
+            d = env.as_dict(env.task.observation())
+            reward = env.compute_reward(d['achieved_goal'], d['desired_goal'], {})
+            verdicts.append((bool(reward == 0.0), env.task.is_success()))
+    assert all(ours == theirs for ours, theirs in verdicts)
+    assert [theirs for _, theirs in verdicts[:4]] == [True, True, False, False]

@@ -5,8 +5,8 @@ What a user would pick instead: Stable-Baselines3 SAC + HER on the same tasks an
 needs: ``observation`` = the state, ``desired_goal`` = the relabelled components of the goal
 half (``spec.relabel_indices``), ``achieved_goal`` = the same components of
 ``spec.goal_from_state(state)``, exactly the relabelling DNCE's replay uses. The sparse
-reward is 0 when the goal point is within the task's success threshold, else -1 (the Fetch
-convention), so SB3 learns from the same success rule that ``dnce eval`` measures.
+reward is 0 where ``spec.goal_reached`` holds, else -1 (the Fetch convention), so SB3 learns
+from the same success rule that ``dnce eval`` measures.
 
 Evaluation is ``training.evaluation.evaluate`` on the registry env with the policy mode and
 the seeds of ``dnce train`` (10 000 019 + seed), so the two progress.csv files compare row
@@ -51,9 +51,6 @@ class HerGoalEnv(gym.Env):
             raise ValueError(f'{task}: SAC + HER needs a state task with continuous actions')
         self.task = tasks.make(task)
         self.idx = list(spec.relabel_indices)
-        slot = spec.goal_position_slots[-1]
-        # Where the goal point's coordinates sit inside the relabelled components.
-        self.point = [self.idx.index(slot + k) for k in range(spec.position_dims)]
         low = np.full(spec.state_dim, -np.inf)
         goal_box = gym.spaces.Box(-np.inf, np.inf, (len(self.idx),), np.float64)
         self.observation_space = gym.spaces.Dict({
@@ -69,10 +66,19 @@ class HerGoalEnv(gym.Env):
                 'achieved_goal': self.spec_.goal_from_state(state)[..., self.idx],
                 'desired_goal': goal[..., self.idx]}
 
+    def goal_half(self, components) -> np.ndarray:
+        """Rebuild full goal halves from their relabelled components (any batch shape)."""
+        components = np.asarray(components, dtype=np.float64)
+        goal = np.broadcast_to(np.asarray(self.spec_.goal_template, dtype=np.float64),
+                               components.shape[:-1] + (self.spec_.state_dim,)).copy()
+        goal[..., self.idx] = components
+        return goal
+
     def compute_reward(self, achieved_goal, desired_goal, info):
-        gap = (np.asarray(achieved_goal)[..., self.point]
-               - np.asarray(desired_goal)[..., self.point])
-        return -(np.linalg.norm(gap, axis=-1) >= self.spec_.success_threshold).astype(np.float32)
+        # The registry's rule itself, so SB3 and `dnce eval` cannot disagree on success.
+        reached = self.spec_.goal_reached(self.goal_half(achieved_goal),
+                                          self.goal_half(desired_goal))
+        return reached.astype(np.float32) - 1.0
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
