@@ -216,7 +216,7 @@ def test_dnce_train_and_eval_on_the_command_line(tmp_path):
 @pytest.mark.parametrize('algo', ['td3_her', 'gcsl'])
 def test_seed_batching_names_why_it_does_not_batch_them(algo):
     reason = seed_batch.unsupported_reason(small_config(algo), SPEC)
-    assert reason is not None and algo in reason and 'dnce, cnce' in reason
+    assert reason is not None and algo in reason and 'batched: dnce, dnce_tc' in reason
 
 
 def test_gcsl_learns_to_reach_on_fetch_reach_in_seconds(tmp_path):

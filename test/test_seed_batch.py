@@ -23,7 +23,7 @@ pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
 def _config(algo='dnce', seed=0, **overrides):
-    values = dict(algo=algo, seed=seed, bins=21 if algo == 'dnce' else 1, batch_size=64,
+    values = dict(algo=algo, seed=seed, bins=1 if algo == 'cnce' else 21, batch_size=64,
                   hidden=(64, 64), repr_dim=16, learning_rate=1e-3)
     values.update(overrides)
     return TrainConfig(**values)
@@ -45,7 +45,7 @@ def _batches(agent, replay, seed, count=3):
     return [agent.sample_batch(replay, rng) for _ in range(count)]
 
 
-@pytest.mark.parametrize('algo', ['dnce', 'cnce'])
+@pytest.mark.parametrize('algo', ['dnce', 'cnce', 'dnce_tc', 'dnce_tc1'])
 def test_seed_k_of_a_batched_update_equals_seed_k_alone(algo):
     replay = _replay()
     alone = [_agent(s, algo) for s in SEEDS]
@@ -55,6 +55,8 @@ def test_seed_k_of_a_batched_update_equals_seed_k_alone(algo):
     for step in range(3):
         expected = [a.update(b[step]) for a, b in zip(alone, batches)]
         got = engine.update([b[step] for b in batches])
+        if algo.startswith('dnce_tc'):
+            assert all(m['consistency_loss'] > 0 for m in got)
         for mine, reference in zip(got, expected):
             assert mine.keys() <= reference.keys()
             for key in mine:

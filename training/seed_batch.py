@@ -16,8 +16,8 @@ heads are one GEMM. ``precision='bf16'`` runs those GEMMs in bfloat16 (AMX on CP
 it, tensor cores on CUDA) from the fp32 master weights, and keeps the losses, softplus and
 log-sum-exp terms, gradients and Adam in fp32.
 
-Supported: the DNCE and contrastive NCE families without temporal consistency on state tasks
-(``unsupported_reason``); other algorithms train their seeds one after another.
+Supported: the DNCE family (with or without temporal consistency) and contrastive NCE on state
+tasks (``unsupported_reason``); other algorithms train their seeds one after another.
 """
 from __future__ import annotations
 
@@ -166,8 +166,9 @@ def unsupported_reason(config, spec) -> str | None:
     """Why the K agents of ``config`` cannot be batched (None: they can)."""
     from training import algorithms
     algo = algorithms.get(config.algo)
-    if algo.family not in ('dnce', 'cnce') or algo.consistency:
-        return f'algo {config.algo!r} is trained seed after seed (batched: dnce, cnce)'
+    if algo.family not in ('dnce', 'cnce'):
+        return (f'algo {config.algo!r} is trained seed after seed '
+                f'(batched: dnce, dnce_tc, dnce_tc1, cnce)')
     if spec.is_image:
         return 'image tasks are trained seed after seed (batched: state tasks)'
     return None
@@ -200,7 +201,7 @@ class SeedBatch:
         reason = unsupported_reason(self.config, self.spec)
         if reason:
             raise ValueError(reason)
-        self.family = first.algo.family
+        self.family, self.consistency = first.algo.family, first.algo.consistency
         self.dtype = _DTYPES[resolve_precision(precision, self.device)]
         self.precision = 'bf16' if self.dtype == torch.bfloat16 else 'fp32'
         self.placements: dict[torch.nn.Parameter, _Placement] = {}
@@ -334,14 +335,18 @@ class SeedBatch:
     def _tensors(self, batches: list[dict]) -> dict[str, torch.Tensor]:
         import numpy as np
         out = {}
-        for key in ('state', 'action', 'offset'):
+        keys = ('state', 'action', 'offset')
+        if self.consistency:
+            keys += ('mid_state', 'mid_action', 'mid_offset', 'mid_valid')
+        for key in keys:
             out[key] = torch.as_tensor(np.stack([b[key] for b in batches]), device=self.device)
         # Each agent's own task maps states to goals (batched tasks differ in the goal half).
         goal = np.stack([a.spec.goal_from_state(b['future_state'])
                          for a, b in zip(self.agents, batches)])
         out['goal'] = torch.as_tensor(goal, dtype=torch.float32, device=self.device)
-        out['state'] = out['state'].float()
-        out['action'] = out['action'].float()
+        for key in ('state', 'action', 'mid_state', 'mid_action'):
+            if key in out:
+                out[key] = out[key].float()
         return out
 
     @staticmethod
@@ -350,6 +355,27 @@ class SeedBatch:
         # vector_norm reduces in one pass; pow(2).sum would write a gradient-sized temporary.
         norms = torch.stack([torch.linalg.vector_norm(p.grad.flatten(1), dim=1) for p in params])
         return norms.square().sum(0)
+
+    def _consistency(self, b, bins, own_logits, g) -> torch.Tensor:
+        """
+        Each seed's temporal consistency loss (Eq. 14 / 18), as ``Agent._critic_dnce``.
+
+        The target is the same goal's prediction k steps later, from the replay's recorded
+        (s_{t+k}, a_{t+k}) under the current critic, without gradient.
+        """
+        cfg, k = self.config, self.k
+        steps = b['mid_offset']
+        valid = b['mid_valid'] & quantities.consistency_valid(b['offset'], steps, cfg.bins)
+        shape = (cfg.bins, cfg.repr_dim)
+        with torch.no_grad():
+            mid = self._mlp(self._pad(torch.cat([b['mid_state'], b['mid_action']], dim=-1)),
+                            self.critic_layers, slice(0, k))
+            future = (mid.unflatten(-1, shape) * g.detach().unflatten(-1, shape)).sum(-1)
+            target = quantities.consistency_target(future.float().flatten(0, 1),
+                                                   bins.flatten(), steps.flatten(), cfg.gamma)
+        target = target.view(k, -1)
+        return torch.stack([losses.temporal_consistency_loss(own_logits[s], target[s], valid[s])
+                            for s in range(k)])
 
     # -- one update ------------------------------------------------------------------------
     def update(self, batches: list[dict]) -> list[dict[str, float]]:
@@ -375,6 +401,9 @@ class SeedBatch:
             masked = torch.zeros_like(sa).scatter(2, index, own)
             logits = torch.bmm(masked.flatten(2), g.transpose(1, 2)).float()
             critic_loss = losses.dnce_critic_loss(logits)
+            if self.consistency:
+                consistency = self._consistency(b, bins, logits.diagonal(dim1=1, dim2=2), g)
+                critic_loss = critic_loss + cfg.consistency_weight * consistency
         else:
             logits = torch.bmm(sa, g.transpose(1, 2)).float()
             critic_loss = losses.cnce_critic_loss(logits)
@@ -422,8 +451,12 @@ class SeedBatch:
 
         for agent in self.agents:
             agent.updates += 1
-        names = ('critic_loss', 'critic_accuracy', 'critic_grad_norm', 'actor_loss',
-                 'entropy', 'actor_grad_norm')
-        values = torch.stack([critic_loss.detach(), accuracy, critic_norm, actor_loss.detach(),
-                              -log_prob.detach().mean(-1), actor_norm]).cpu().tolist()
+        names = ['critic_loss', 'critic_accuracy', 'critic_grad_norm', 'actor_loss',
+                 'entropy', 'actor_grad_norm']
+        values = [critic_loss.detach(), accuracy, critic_norm, actor_loss.detach(),
+                  -log_prob.detach().mean(-1), actor_norm]
+        if self.family == 'dnce' and self.consistency:
+            names.append('consistency_loss')
+            values.append(consistency.detach())
+        values = torch.stack(values).cpu().tolist()
         return [{name: values[i][s] for i, name in enumerate(names)} for s in range(k)]
