@@ -225,11 +225,13 @@ def test_update_bench_runs_and_reports_ratios_first():
                               image=False)
     assert list(result)[0] == 'ratios'
     assert {'dnce_vs_literal', 'dnce_vs_matmul', 'dnce_tc_overhead', 'per_seed_speedup_k2',
-            'k1_engine_vs_agent'} <= set(result['ratios'])
+            'k1_engine_vs_agent', 'tc_engine_vs_agent'} <= set(result['ratios'])
     precisions = ['fp32', 'bf16'] if result['matmul_gflops_bf16'] else ['fp32']
     batched = {f'dnce_k{k}_{p}' for k in (1, 2) for p in precisions}
-    assert set(result['updates_per_s']) == {'dnce', 'dnce_tc', 'cnce', 'literal_alg1', *batched}
-    assert set(result['seed_updates_per_s']) == batched
+    tc = {f'dnce_tc_k1_{p}' for p in precisions}
+    assert set(result['updates_per_s']) == {'dnce', 'dnce_tc', 'cnce', 'literal_alg1', *batched,
+                                            *tc}
+    assert set(result['seed_updates_per_s']) == batched | tc
     # One batched call does the work of every seed it holds.
     flops = result['gflop_per_update']
     assert flops['dnce_k2_fp32'] == pytest.approx(2 * flops['dnce_k1_fp32'], rel=2e-2)

@@ -189,6 +189,10 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
         for precision in precisions:
             runners[f'dnce_k{k}_{precision}'] = _Batched(spec, _config('dnce', batch_size), dev,
                                                          k, precision)
+    if 'dnce_tc' in names:  # what `dnce train --algo dnce_tc` runs
+        for precision in precisions:
+            runners[f'dnce_tc_k1_{precision}'] = _Batched(spec, _config('dnce_tc', batch_size),
+                                                          dev, 1, precision)
     image_spec = get_spec('fetch_reach_image')
     if image:
         for precision in precisions:
@@ -256,6 +260,9 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
     ratios[f'k{seeds}_bf16_vs_fp32'] = (batched['bf16'] / batched['fp32'] if bf16
                                         else float('nan'))
     ratios['k1_engine_vs_agent'] = updates['dnce_k1_fp32'] / updates['dnce']
+    if 'dnce_tc' in updates:
+        tc_best = max(precisions, key=lambda p: updates[f'dnce_tc_k1_{p}'])
+        ratios['tc_engine_vs_agent'] = updates[f'dnce_tc_k1_{tc_best}'] / updates['dnce_tc']
     if image:
         image_rates = {p: updates[f'dnce_image_{p}'] for p in precisions}
         ratios['image_bf16_vs_fp32'] = (image_rates['bf16'] / image_rates['fp32'] if bf16
