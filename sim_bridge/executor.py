@@ -2,6 +2,7 @@
 import signal
 import threading
 import time
+import traceback
 
 import rclpy
 import rclpy.executors
@@ -66,10 +67,16 @@ class ControlPath:
     lifecycle and diagnostics entities pays for all of them on every observation; the
     observation subscription and the command publishers on this entity-free sibling (same
     namespace and remaps, ``_<owner>_control``, hidden from ``ros2 node list``) do not.
-    Callbacks then run in this thread: the owner guards what both threads touch.
+    Callbacks then run in this thread: the owner guards what both threads touch. A callback
+    that raises is a bug, but the robot's control path must not die of it: the exception is
+    logged on the owner's logger (the first with its traceback, then at most once a second
+    with the count, ``callback_errors``) and the thread spins on.
     """
 
     def __init__(self, owner):
+        self._logger = owner.get_logger()
+        self.callback_errors = 0
+        self._last_report = -float('inf')
         name = f'_{owner.get_name()}_control'
         self.node = rclpy.create_node(
             name, namespace=owner.get_namespace(), context=owner.context,
@@ -83,10 +90,28 @@ class ControlPath:
         self._thread.start()
 
     def _spin(self) -> None:
-        try:
-            self.executor.spin()
-        except (rclpy.executors.ExternalShutdownException, rclpy.executors.ShutdownException):
-            pass
+        while True:
+            try:
+                self.executor.spin()
+                return
+            except (rclpy.executors.ExternalShutdownException,
+                    rclpy.executors.ShutdownException):
+                return
+            except Exception as exc:  # noqa: BLE001 - see the class docstring
+                if not rclpy.ok(context=self.executor.context):
+                    return
+                self.callback_errors += 1
+                now = time.monotonic()
+                if self.callback_errors == 1:
+                    self._logger.error('control path callback failed, still spinning:\n'
+                                       + traceback.format_exc())
+                elif now - self._last_report >= 1.0:
+                    self._logger.error(f'control path callback failed again '
+                                       f'({self.callback_errors} in all): '
+                                       f'{type(exc).__name__}: {exc}')
+                else:
+                    continue
+                self._last_report = now
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=5.0)

@@ -5,7 +5,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -86,8 +85,13 @@ def test_live_recording_round_trips_in_mcap_and_sqlite3(tmp_path):
                                  log_dir=tmp_path / 'logs')
             wait_until(lambda: counter.count_publishers('action') >= 1, 60.0,
                        lambda s: rclpy.spin_once(counter, timeout_sec=s), group, 'policy_node')
-            time.sleep(1.0)  # the recorders match the policy's action writer too
-            wait_until(lambda: len(counter.ends) >= 30, 120.0,
+            # The recorders must match the policy's action writer too: at ~14 episodes/s
+            # a fixed second's wait lost 20 of 30 episodes' actions under load.
+            wait_until(lambda: counter.recording('/action', len(recorders)), 60.0,
+                       lambda s: rclpy.spin_once(counter, timeout_sec=s), group,
+                       'both recorders writing actions')
+            start = len(counter.ends)
+            wait_until(lambda: len(counter.ends) >= start + 30, 120.0,
                        lambda s: rclpy.spin_once(counter, timeout_sec=s), group, '30 episodes')
             policy.stop()
             sim.stop()

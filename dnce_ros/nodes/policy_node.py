@@ -139,15 +139,20 @@ class PolicyNode(LifecycleNode):
 
     # -- lifecycle ------------------------------------------------------------------------
     def on_configure(self, state) -> TransitionCallbackReturn:
-        try:
-            self._configure()
-        except Exception as exc:  # noqa: BLE001 - whatever it is, the node reports it
-            self.failure = (str(exc) if isinstance(exc, StartupError)
-                            else f'{type(exc).__name__}: {exc}')
+        # Under the lock: the control path's thread spins from its creation on, and a latched
+        # goal can arrive before the forecast outlet exists (seen under load: the callback's
+        # AttributeError killed that thread). Its guarded callbacks wait for the whole node.
+        with self.lock:
+            try:
+                self._configure()
+                self.failure = ''
+            except Exception as exc:  # noqa: BLE001 - whatever it is, the node reports it
+                self.failure = (str(exc) if isinstance(exc, StartupError)
+                                else f'{type(exc).__name__}: {exc}')
+        if self.failure:
             self.get_logger().error(f'configure failed: {self.failure}')
-            self._release()
+            self._release()  # outside the lock: it joins the control thread
             return TransitionCallbackReturn.FAILURE
-        self.failure = ''
         return TransitionCallbackReturn.SUCCESS
 
     def _configure(self) -> None:
@@ -536,7 +541,12 @@ class PolicyNode(LifecycleNode):
                 worst.raise_to(health.WARN, f'{rejected - self._rejected_reported} messages '
                                f'rejected in the last second')
             self._rejected_reported = rejected
+            errors = self.control.callback_errors if self.control is not None else 0
+            if errors:
+                worst.raise_to(health.ERROR, f'{errors} control path callbacks failed '
+                               f'(see the log)')
             values.update({
+                'control_callback_errors': errors,
                 'task': self.spec.name, 'checkpoint': self.updates.current_path or self.path,
                 'observations_per_s': obs['rate_hz'], 'actions_per_s': act['rate_hz'],
                 'observations': obs['total'], 'actions': act['total'],
