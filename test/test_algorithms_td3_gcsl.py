@@ -82,7 +82,10 @@ class StubTargetTwins:
 
 def test_td3_target_uses_the_smaller_target_twin_at_the_smoothed_target_action():
     gamma = 0.9
-    agent = Agent(SPEC, small_config('td3_her', gamma=gamma), torch.device('cpu'))
+    # Its own noise stream: with the global one the draw depended on the tests run before,
+    # and about one draw in 25 put no row of the 256 beyond the 0.5 clip.
+    agent = Agent(SPEC, small_config('td3_her', gamma=gamma), torch.device('cpu'),
+                  torch.Generator().manual_seed(3))
     agent.target_actor, agent.target_critic = StubTargetActor(), StubTargetTwins()
     b = agent.to_tensors(agent.relabel(agent.sample_batch(slow_walk_replay(),
                                                           np.random.default_rng(1))))
