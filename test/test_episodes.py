@@ -344,3 +344,23 @@ def test_a_stray_end_stamped_far_ahead_does_not_stop_the_stream_for_good():
     # Episodes are lost around the stray message (counted), then assembly goes on exactly.
     assert len(got) >= 8
     assert_episodes(got[-6:], expected[-6:])
+
+
+def test_ended_episodes_without_their_actions_wait_in_the_report_and_warn():
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from dnce_ros.nodes.learner_node import robot_health
+    events, _ = make_stream([5, 5, 5])
+    assembler = EpisodeAssembler(S, A)
+    # The policy's action writer never matched: observations and ends only.
+    feed(assembler, [e for e in events if e[0] != 'act'])
+    report = assembler.report()
+    assert report['episodes'] == 0 and report['waiting_episodes'] == 3
+    assert report['waiting_transitions'] == 15
+    level, message = robot_health(report)
+    assert level == DiagnosticStatus.WARN and '3 ended episodes' in message
+    # A whole stream leaves nothing waiting, and the robot is OK.
+    healthy = EpisodeAssembler(S, A)
+    feed(healthy, events)
+    assert 'waiting_episodes' not in healthy.report()
+    assert robot_health(healthy.report()) == (DiagnosticStatus.OK, 'ingesting')

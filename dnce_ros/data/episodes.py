@@ -276,9 +276,13 @@ class EpisodeAssembler:
         self._paired_pending = 0
 
     def report(self) -> dict:
+        # Ended episodes not yet assembled: they wait for what they miss (their actions,
+        # when a policy's writer never matched this reader), so they are in no count yet.
+        waiting = ({'waiting_episodes': len(self._ends),
+                    'waiting_transitions': self.waiting_transitions} if self._ends else {})
         return {'source': self.source, 'episodes': self.episodes,
                 'transitions': self.transitions, 'last_episode': self.last_episode,
-                'announced_transitions': self.announced_transitions,
+                'announced_transitions': self.announced_transitions, **waiting,
                 **{k: int(v) for k, v in sorted(self.counts.items()) if v}}
 
     # -- assembly -------------------------------------------------------------------------

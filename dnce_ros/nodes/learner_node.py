@@ -138,6 +138,25 @@ def previous_status(out_dir: Path) -> dict:
     return status if isinstance(status, dict) else {}
 
 
+# Ended episodes a robot may have waiting before /diagnostics says so: one or two wait for
+# reordered messages in normal running; more mean that what they miss is not coming.
+WAITING_EPISODES_WARN = 3
+
+
+def robot_health(counts: dict) -> tuple[bytes, str]:
+    """Return the diagnostic level and message of one robot's assembler report."""
+    problems = []
+    if counts.get('lost_transitions'):
+        problems.append(f"{counts['lost_transitions']} transitions lost")
+    waiting = counts.get('waiting_episodes', 0)
+    if waiting >= WAITING_EPISODES_WARN:
+        problems.append(f'{waiting} ended episodes ({counts.get("waiting_transitions", 0)} '
+                        f'transitions) wait unassembled: are its actions reaching the learner?')
+    if problems:
+        return DiagnosticStatus.WARN, '; '.join(problems)
+    return DiagnosticStatus.OK, 'ingesting'
+
+
 class LearnerFailed(Exception):
     """The training thread stopped on an error; the node exits non-zero."""
 
@@ -422,9 +441,9 @@ class LearnerNode(Node):
                                 else str(v)) for k, v in status.items() if k != 'robots']
         msg = DiagnosticArray(status=[main])
         for ns, counts in status['robots'].items():
+            level, message = robot_health(counts)
             msg.status.append(DiagnosticStatus(
-                level=DiagnosticStatus.OK if not counts.get('lost_transitions')
-                else DiagnosticStatus.WARN, name=f'robot {ns}', hardware_id=ns,
+                level=level, name=f'robot {ns}', message=message, hardware_id=ns,
                 values=[KeyValue(key=k, value=str(v)) for k, v in counts.items()]))
         msg.header.stamp = self.get_clock().now().to_msg()
         self.status_pub.publish(msg)
