@@ -10,6 +10,8 @@ import rclpy.parameter
 from rclpy.duration import Duration
 from rclpy.signals import SignalHandlerOptions
 
+from sim_bridge.problem_log import ProblemLog
+
 
 def _interrupt(signum, frame):
     raise KeyboardInterrupt
@@ -69,14 +71,13 @@ class ControlPath:
     namespace and remaps, ``_<owner>_control``, hidden from ``ros2 node list``) do not.
     Callbacks then run in this thread: the owner guards what both threads touch. A callback
     that raises is a bug, but the robot's control path must not die of it: the exception is
-    logged on the owner's logger (the first with its traceback, then at most once a second
-    with the count, ``callback_errors``) and the thread spins on.
+    logged on the owner's logger with its traceback (each kind at most once a second, with
+    the count: ``ProblemLog``), counted in ``callback_errors``, and the thread spins on.
     """
 
     def __init__(self, owner):
-        self._logger = owner.get_logger()
-        self.callback_errors = 0
-        self._last_report = -float('inf')
+        # Long enough for a traceback; one kind of failure at most once a second.
+        self._report = ProblemLog(owner.get_logger().error, max_chars=8000)
         name = f'_{owner.get_name()}_control'
         self.node = rclpy.create_node(
             name, namespace=owner.get_namespace(), context=owner.context,
@@ -97,21 +98,15 @@ class ControlPath:
             except (rclpy.executors.ExternalShutdownException,
                     rclpy.executors.ShutdownException):
                 return
-            except Exception as exc:  # noqa: BLE001 - see the class docstring
+            except Exception:  # noqa: BLE001 - see the class docstring
                 if not rclpy.ok(context=self.executor.context):
                     return
-                self.callback_errors += 1
-                now = time.monotonic()
-                if self.callback_errors == 1:
-                    self._logger.error('control path callback failed, still spinning:\n'
-                                       + traceback.format_exc())
-                elif now - self._last_report >= 1.0:
-                    self._logger.error(f'control path callback failed again '
-                                       f'({self.callback_errors} in all): '
-                                       f'{type(exc).__name__}: {exc}')
-                else:
-                    continue
-                self._last_report = now
+                self._report('control path callback failed, still spinning:\n'
+                             + traceback.format_exc())
+
+    @property
+    def callback_errors(self) -> int:
+        return self._report.count
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=5.0)

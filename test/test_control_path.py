@@ -1,7 +1,6 @@
 """The control path's thread: it survives a failing callback, and it waits for configure."""
 import time
 
-import pytest
 import rclpy
 from geometry_msgs.msg import PoseStamped
 from rclpy.lifecycle import TransitionCallbackReturn
@@ -79,8 +78,3 @@ def test_a_latched_goal_that_arrives_during_configure_waits_for_it(monkeypatch):
         sender.destroy_node()
     finally:
         rclpy.try_shutdown()
-
-
-@pytest.fixture(autouse=True)
-def _mujoco_gl(monkeypatch):
-    monkeypatch.setenv('MUJOCO_GL', 'egl')

@@ -49,12 +49,13 @@ def temporal_consistency_loss(logits: torch.Tensor, target_log_ratio: torch.Tens
     (``quantities.consistency_target``). The ratio is turned into the classifier's
     probability C = w / (1 + w) = sigmoid(log w) and used as a soft label, under a stop-gradient.
     The mean runs over the ``valid`` rows (those with 1 <= k < H); none valid gives 0.
+    Leading dimensions (seeds trained side by side) give one loss each.
     """
     label = torch.sigmoid(target_log_ratio.detach())
     # -[C' log C + (1 - C') log(1 - C)], written with softplus for large |logit|.
     bce = label * F.softplus(-logits) + (1 - label) * F.softplus(logits)
     valid = valid.to(logits.dtype)
-    return (bce * valid).sum() / valid.sum().clamp(min=1.0)
+    return (bce * valid).sum(-1) / valid.sum(-1).clamp(min=1.0)
 
 
 def cnce_critic_loss(logits: torch.Tensor) -> torch.Tensor:

@@ -373,9 +373,7 @@ class SeedBatch:
             future = (mid.unflatten(-1, shape) * g.detach().unflatten(-1, shape)).sum(-1)
             target = quantities.consistency_target(future.float().flatten(0, 1),
                                                    bins.flatten(), steps.flatten(), cfg.gamma)
-        target = target.view(k, -1)
-        return torch.stack([losses.temporal_consistency_loss(own_logits[s], target[s], valid[s])
-                            for s in range(k)])
+        return losses.temporal_consistency_loss(own_logits, target.view(k, -1), valid)
 
     # -- one update ------------------------------------------------------------------------
     def update(self, batches: list[dict]) -> list[dict[str, float]]:
@@ -455,7 +453,7 @@ class SeedBatch:
                  'entropy', 'actor_grad_norm']
         values = [critic_loss.detach(), accuracy, critic_norm, actor_loss.detach(),
                   -log_prob.detach().mean(-1), actor_norm]
-        if self.family == 'dnce' and self.consistency:
+        if self.consistency:
             names.append('consistency_loss')
             values.append(consistency.detach())
         values = torch.stack(values).cpu().tolist()
