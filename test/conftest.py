@@ -8,6 +8,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from sim_bridge.dds_shm import remove_stale_ports  # noqa: E402
+
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('MUJOCO_GL', 'egl')
 
@@ -26,6 +28,9 @@ def ros_domain(monkeypatch):
     _domains.insert(0, domain)
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    # Earlier runs reuse these domains and SIGKILL nodes in them: their shared-memory ports
+    # must not be reopened (sim_bridge.dds_shm).
+    remove_stale_ports(domain)
     return domain
 
 

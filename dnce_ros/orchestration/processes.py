@@ -10,6 +10,7 @@ from pathlib import Path
 
 from dnce_ros.orchestration.logs import (LOG_BACKUPS, LOG_MAX_BYTES, OutputPump, RollingLog,
                                          log_files)
+from sim_bridge.dds_shm import remove_stale_ports
 
 # Executable name -> module, so children run with this interpreter whether or not the
 # console scripts are on PATH.
@@ -25,6 +26,8 @@ def ros_environment(domain_id: int | None = None) -> dict[str, str]:
     if domain_id is not None:
         env['ROS_DOMAIN_ID'] = str(domain_id)
     env.setdefault('ROS_DOMAIN_ID', str(domain_id_for(os.getpid())))
+    if env['ROS_DOMAIN_ID'].isdigit():
+        remove_stale_ports(int(env['ROS_DOMAIN_ID']))  # before the nodes start: see dds_shm
     env.setdefault('MUJOCO_GL', 'egl')
     env['PYTHONUNBUFFERED'] = '1'
     return env
