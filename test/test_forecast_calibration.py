@@ -198,3 +198,111 @@ def test_policy_nodes_forecast_path_publishes_the_maps_probability(tmp_path):
         assert outlet.refused == 1
     finally:
         outlet.close()
+
+
+# Steps to arrival = expm1(1.0 + 0.5 distance - 0.3 log Q) times log-normal noise.
+ETA_TRUTH = {'log_q': -0.3, 'goal_distance': 0.5}
+
+
+def draw_eta(n, rng, noise=0.05):
+    values = {'log_q': rng.uniform(-2.0, 2.0, n), 'goal_distance': rng.uniform(0.0, 6.0, n),
+              'expected_steps': rng.uniform(5.0, 40.0, n)}  # carries nothing here
+    index = 1.0 + sum(ETA_TRUTH[f] * values[f] for f in ETA_TRUTH)
+    return values, np.expm1(index + rng.normal(0.0, noise, n))
+
+
+def test_the_eta_fit_recovers_a_known_law_and_ignores_a_useless_feature():
+    rng = np.random.default_rng(11)
+    values, steps = draw_eta(3000, rng)
+    eta = fc.EtaMap.fit(values, steps)
+    assert eta.features == fc.DEFAULT_ETA_FEATURES
+    per_unit = dict(zip(eta.features, eta.weight / eta.scale))
+    assert per_unit['log_q'] == pytest.approx(-0.3, abs=0.01)
+    assert per_unit['goal_distance'] == pytest.approx(0.5, abs=0.01)
+    assert abs(per_unit['expected_steps']) < 0.002
+    fresh, truth = draw_eta(500, rng, noise=0.0)
+    np.testing.assert_allclose(eta.predict(fresh), truth, rtol=0.03, atol=0.15)
+    assert eta.meta['goals'] == 3000 and eta.meta['rms_log_residual'] == pytest.approx(0.05,
+                                                                                        abs=0.01)
+
+
+def test_the_eta_never_moves_against_its_features():
+    rng = np.random.default_rng(12)
+    values, steps = draw_eta(2000, rng)
+    # Here the steps fall as the goal gets farther: the map may not follow (weight >= 0).
+    flipped = {**values, 'goal_distance': -values['goal_distance']}
+    eta = fc.EtaMap.fit(flipped, steps, ('log_q', 'goal_distance'))
+    assert eta.weight[1] == pytest.approx(0.0, abs=1e-9) and eta.weight[0] < 0
+    with pytest.raises(ValueError, match='sign'):
+        fc.EtaMap(('goal_distance',), [0.0], [1.0], [0.5], [1.0], [-1.0], 1.0)
+    with pytest.raises(ValueError, match='more reached goals'):
+        fc.EtaMap.fit({k: v[:3] for k, v in values.items()}, steps[:3])
+    with pytest.raises(ValueError, match='steps >= 0'):
+        fc.EtaMap.fit(values, -steps)
+
+
+def test_the_eta_is_stored_with_the_map_and_the_one_row_path_agrees(tmp_path):
+    rng = np.random.default_rng(13)
+    values, _, success = draw(2000, rng)
+    cal = fc.CalibrationMap.fit_features(values, success, ('log_q', 'goal_distance'))
+    eta_values, steps = draw_eta(1000, rng)
+    cal.eta = fc.EtaMap.fit(eta_values, steps, meta={'validation': {'spearman': 0.9}})
+    path = tmp_path / 'm.calibration.json'
+    cal.save(path)
+    data = json.loads(path.read_text())
+    assert data['eta']['features'] == list(fc.DEFAULT_ETA_FEATURES)
+    again = fc.CalibrationMap.load(path)
+    assert again.eta.meta['validation'] == {'spearman': 0.9} and 'eta' not in again.meta
+    fresh = draw_eta(50, rng)[0]
+    fresh['goal_distance'][0] = 1e4  # beyond the fit: clipped like the P(reach) map's
+    np.testing.assert_allclose(again.eta.predict(fresh), cal.eta.predict(fresh))
+    one = [again.eta.steps_one([fresh[f][i] for f in again.eta.features]) for i in range(50)]
+    np.testing.assert_allclose(one, cal.eta.predict(fresh), rtol=1e-12)
+    # A map without one (older files) has no ETA; a broken entry is refused by name.
+    del data['eta']
+    path.write_text(json.dumps(data))
+    assert fc.CalibrationMap.load(path).eta is None
+    data['eta'] = {'features': ['log_q'], 'low': [0.0], 'high': [1.0], 'mean': [0.0],
+                   'scale': [1.0], 'weight': [0.5], 'bias': 1.0}  # ETA rising with log Q
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match='ETA map weights'):
+        fc.CalibrationMap.load(path)
+    data['eta'] = {'features': ['log_q']}
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="eta entry has no 'low'"):
+        fc.CalibrationMap.load(path)
+
+
+def test_the_forecast_carries_the_calibrated_eta_on_the_wire(tmp_path):
+    path, meta = _maze_checkpoint(tmp_path)
+    rng = np.random.default_rng(14)
+    values, _, success = draw(2000, rng)
+    cal = fc.CalibrationMap.fit_features(values, success, ('log_q', 'goal_distance'),
+                                         meta={'checkpoint_counters': meta['counters']})
+    eta_values, steps = draw_eta(1000, rng)
+    cal.eta = fc.EtaMap.fit(eta_values, steps)
+    cal.save(fc.calibration_path(path))
+    forecaster, warnings = fc.load_forecaster(path, MAZE)
+    assert warnings == []
+    states, goals = rng.uniform(0, 11, (10, 2)), rng.uniform(0, 11, (10, 2))
+    actions = rng.uniform(-1, 1, (10, 2))
+    *summary, _ = forecaster.batch(states, actions, goals)
+    expected_eta = cal.eta.predict(forecaster.features(states, goals, summary))
+    for i in range(10):
+        forecast = forecaster.forecast(states[i], actions[i], forecaster.fold(goals[i]))
+        assert forecast.eta_steps == pytest.approx(expected_eta[i], rel=1e-4)
+        labels, wire_values = forecast.fields()
+        at = labels.index('eta_steps')
+        assert labels[at + 1] == 'eta_s'
+        assert wire_values[at + 1] == pytest.approx(forecast.eta_steps * MAZE.control_dt)
+        parsed = fc.forecast_from_fields(labels, wire_values, MAZE.control_dt)
+        assert parsed.eta_steps == pytest.approx(forecast.eta_steps)
+        assert forecast.label().startswith(f'ETA {forecast.eta_steps:.0f} steps (')
+        assert 'Eq. 6 90 % by' in forecast.label()
+    # Without the ETA, the wire has no eta fields and the label shows Eq. 6's mean.
+    cal.eta = None
+    cal.save(fc.calibration_path(path))
+    forecaster, _ = fc.load_forecaster(path, MAZE)
+    forecast = forecaster.forecast(states[0], actions[0], forecaster.fold(goals[0]))
+    assert forecast.eta_steps is None and 'eta_steps' not in forecast.fields()[0]
+    assert forecast.label().startswith(f'ETA {forecast.expected_steps:.0f} steps (')

@@ -68,9 +68,18 @@ def test_forecasts_are_stamped_by_their_observation_and_unlikely_goals_refused(t
             wait_until(lambda: any(m.id == 1 and 'ETA' in m.text for m in w.markers), 10.0,
                        w.spin, group, 'a labelled goal marker')
             assert w.forecasts, 'no reach_forecast'
-            stamps = set(w.observations)
+            # Reliable delivery is eventual: a sample lost on the way is sent again after the
+            # writer's next heartbeat (Fast DDS: 3 s), so the observations behind the
+            # forecasts may come after them.
             # On a loaded machine the watcher's reader can match sim_bridge's writer after
             # its first observation went out: forecasts from before that are not checked.
+
+            def answered():
+                return [wire.stamp_key(m.header.stamp) for m in w.forecasts
+                        if wire.stamp_key(m.header.stamp) >= min(w.observations, default=0)]
+            wait_until(lambda: w.observations and set(answered()) <= set(w.observations), 10.0,
+                       w.spin, group, 'the observations the forecasts answer')
+            stamps = set(w.observations)
             seen = [m for m in w.forecasts if wire.stamp_key(m.header.stamp) >= min(stamps)]
             assert len(seen) >= len(w.forecasts) - 2, (len(seen), len(w.forecasts))
             for msg in seen:

@@ -25,7 +25,8 @@ import time
 
 import numpy as np
 
-from dnce_ros.control.forecast import (DEFAULT_FEATURES, CalibrationMap, ReachForecaster,
+from dnce_ros.control.forecast import (DEFAULT_ETA_FEATURES, DEFAULT_FEATURES,
+                                       CalibrationMap, EtaMap, ReachForecaster,
                                        calibration_path, load_forecaster)
 from dnce_ros.control.policy import default_checkpoint, load_actor
 from training import calibration
@@ -109,8 +110,10 @@ def onset(forecaster: ReachForecaster, rollouts: list[Rollout]) -> dict[str, np.
     goals = np.array([r.goal for r in rollouts])
     dist, expected, p50, p90, log_q, probability = forecaster.batch(states, actions, goals)
     features = forecaster.features(states, goals, (dist, expected, p50, p90, log_q))
+    cal = forecaster.calibration
+    eta = cal.eta.predict(features) if cal is not None and cal.eta is not None else None
     return {'distribution': dist, 'expected': expected, 'p50': p50, 'p90': p90, 'log_q': log_q,
-            'probability': probability, 'features': features,
+            'probability': probability, 'eta': eta, 'features': features,
             'source': np.array([r.source for r in rollouts]),
             'success': np.array([r.success for r in rollouts]),
             'steps': np.array([r.success_step if r.success else -1 for r in rollouts])}
@@ -154,7 +157,8 @@ def relabelled_pairs(forecaster: ReachForecaster, rollouts: list[Rollout], n: in
 
 def fit_calibration(task: str, checkpoint: str = '', goals: int = 1000, seed: int = 1000,
                     progress=None, source: str = 'both', validation: float = 0.25,
-                    features=DEFAULT_FEATURES) -> tuple[CalibrationMap, str]:
+                    features=DEFAULT_FEATURES,
+                    eta_features=DEFAULT_ETA_FEATURES) -> tuple[CalibrationMap, str]:
     """
     Fit P(reach) on fresh rollouts (env seeds ``seed``..) and save it beside the checkpoint.
 
@@ -164,7 +168,8 @@ def fit_calibration(task: str, checkpoint: str = '', goals: int = 1000, seed: in
     out: the map is fitted on the rest
     (``CalibrationMap.fit_features``) and its figures on the held-out goals are stored in the
     file (``validation``), beside those of the map of log Q alone fitted on the same goals
-    (``validation_log_q_only``). The shipped map is the one those figures describe.
+    (``validation_log_q_only``). The shipped map is the one those figures describe. The
+    calibrated ETA (``fit_eta``) is fitted on the same training goals and stored with it.
     """
     from sim_bridge.tasks import get_spec
     from training import checkpoint as ckpt
@@ -220,9 +225,40 @@ def fit_calibration(task: str, checkpoint: str = '', goals: int = 1000, seed: in
         return _rounded(out)
     cal.meta['validation'] = report(cal)
     cal.meta['validation_log_q_only'] = report(log_q_only)
+    cal.eta = fit_eta(rows, held, eta_features)
     out = calibration_path(path)
     cal.save(out)
     return cal, str(out)
+
+
+# Fewer reached training goals than this fit no ETA (the forecast then has none).
+MIN_ETA_GOALS = 20
+
+
+def fit_eta(rows: dict, held: np.ndarray, features=DEFAULT_ETA_FEATURES) -> EtaMap | None:
+    """
+    Fit the calibrated ETA on the training goals reached after onset; None if too few.
+
+    Its Spearman correlation with the observed steps on the held-out reached goals is stored
+    beside that of Eq. 6's mean and of the straight-line goal distance on the same goals.
+    """
+    reached = rows['success'] & (rows['steps'] > 0)
+    train, test = reached & ~held, reached & held
+    if train.sum() < MIN_ETA_GOALS:
+        return None
+    eta = EtaMap.fit({k: v[train] for k, v in rows['features'].items()}, rows['steps'][train],
+                     features)
+    predicted = eta.predict({k: v[test] for k, v in rows['features'].items()})
+    steps = rows['steps'][test]
+    if test.sum() >= 3:
+        eta.meta['validation'] = _rounded({
+            'goals': int(test.sum()), 'spearman': spearman(predicted, steps),
+            'spearman_eq6_expected': spearman(rows['expected'][test], steps),
+            'spearman_goal_distance': spearman(rows['features']['goal_distance'][test], steps),
+            'mean_abs_error_steps': float(np.mean(np.abs(predicted - steps))),
+            'mean_abs_error_eq6_expected': float(np.mean(np.abs(rows['expected'][test] - steps))),
+        })
+    return eta
 
 
 def _rounded(value):
@@ -268,6 +304,12 @@ def quality_figures(task: str, checkpoint: str = '', goals: int = 500, pairs: in
         'eq6_offset_ece_approach': approach, 'eq6_pairs_approach': int(before.sum()),
         'eta_spearman': spearman(rows['expected'][reached], rows['steps'][reached]),
         'eta_goals': int(reached.sum()),
+        'eta_spearman_calibrated': spearman(rows['eta'][reached], rows['steps'][reached])
+        if rows['eta'] is not None else float('nan'),
+        'eta_spearman_goal_distance': spearman(rows['features']['goal_distance'][reached],
+                                               rows['steps'][reached]),
+        'mean_eta_steps': float(rows['eta'][reached].mean())
+        if rows['eta'] is not None and reached.any() else float('nan'),
         'reached_at_onset': int((rows['steps'] == 0).sum()),
         'mean_expected_steps': float(rows['expected'].mean()),
         'mean_observed_steps': float(rows['steps'][reached].mean()) if reached.any()
@@ -525,7 +567,8 @@ def ros_goal_forecasts(task: str, goals: int = 200, checkpoint: str = '', seed: 
             rclpy.try_shutdown()
     forecasts.sort()
     stamps = np.array([f[0] for f in forecasts])
-    rows = {'probability': [], 'expected': [], 'success': [], 'steps': [], 'stale': []}
+    rows = {'probability': [], 'expected': [], 'eta': [], 'success': [], 'steps': [],
+            'stale': []}
     # An episode's forecasts lie between its start and its episode_end; its goal is the one
     # its last forecast names (the first observation may be answered before the new goal
     # arrived, on another topic), its onset forecast the first that names that goal. The
@@ -541,6 +584,7 @@ def ros_goal_forecasts(task: str, goals: int = 200, checkpoint: str = '', seed: 
         rows['stale'].append(f is not window[0])  # answered for the previous goal first
         rows['probability'].append(np.nan if f.probability is None else f.probability)
         rows['expected'].append(f.expected_steps)
+        rows['eta'].append(np.nan if f.eta_steps is None else f.eta_steps)
         rows['success'].append(end['success'])
         rows['steps'].append(end['steps'] if end['success'] else -1)
     return {k: np.array(v) for k, v in rows.items()}
@@ -564,6 +608,9 @@ def ros_figures(task: str, goals: int, checkpoint: str = '') -> dict:
                         'ros_p_reach_auc_fresh': more['auc']})
     reached = rows['success'] & (rows['steps'] > 0)
     out['ros_eta_spearman'] = spearman(rows['expected'][reached], rows['steps'][reached])
+    if reached.any() and np.all(np.isfinite(rows['eta'][reached])):
+        out['ros_eta_spearman_calibrated'] = spearman(rows['eta'][reached],
+                                                      rows['steps'][reached])
     return out
 
 
@@ -608,6 +655,7 @@ def print_table(f: dict) -> None:
                 'p_reach_log_loss', 'p_reach_auc', 'env_goals', 'env_goals_success_rate',
                 'p_reach_ece_env_goals', 'p_reach_ece_if_calibrated_env_goals',
                 'p_reach_log_loss_env_goals', 'p_reach_auc_env_goals', 'eta_spearman', 'eta_goals',
+                'eta_spearman_calibrated', 'eta_spearman_goal_distance', 'mean_eta_steps',
                 'reached_at_onset', 'mean_expected_steps', 'mean_observed_steps', 'flagged',
                 'flagged_among_reached', 'flagged_among_failed', 'actor_us', 'forecast_us',
                 'forecast_vs_actor_cost', 'rtt_on_vs_off_p50', 'rtt_on_vs_off_p99',
@@ -615,7 +663,8 @@ def print_table(f: dict) -> None:
                 'forecasts_published', 'ros_goals', 'ros_success_rate', 'ros_p_reach_ece',
                 'ros_p_reach_ece_if_calibrated', 'ros_p_reach_auc', 'ros_goals_fresh',
                 'ros_p_reach_ece_fresh', 'ros_p_reach_auc_fresh',
-                'ros_eta_spearman', 'ros_episodes_first_answered_for_previous_goal',
+                'ros_eta_spearman', 'ros_eta_spearman_calibrated',
+                'ros_episodes_first_answered_for_previous_goal',
                 'flag_goals_below_10pct', 'flagged_share_below_10pct',
                 'flag_goals_above_90pct', 'flagged_share_above_90pct'):
         if key in f:

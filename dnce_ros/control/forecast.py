@@ -122,6 +122,7 @@ class Forecast:
     probability: float | None     # calibrated P(reach within an episode); None: no map
     control_dt: float
     goal_position: tuple | None = None  # the goal (world, m) the forecast is about
+    eta_steps: float | None = None      # calibrated steps to first arrival; None: no map
 
     @property
     def bins(self) -> int:
@@ -140,6 +141,9 @@ class Forecast:
         if self.probability is not None:
             labels.append('p_reach')
             values.append(self.probability)
+        if self.eta_steps is not None:
+            labels += ['eta_steps', 'eta_s']
+            values += [self.eta_steps, self.seconds(self.eta_steps)]
         if self.goal_position is not None:
             labels += ['goal_x', 'goal_y', 'goal_z']
             values += [float(v) for v in self.goal_position]
@@ -151,8 +155,11 @@ class Forecast:
         """Return a one-line summary, as the goal marker shows it."""
         def steps(k):
             return f'{k}+' if k >= self.bins else f'{k}'
-        text = (f'ETA {self.expected_steps:.0f} steps ({self.seconds(self.expected_steps):.2f} '
-                f's), 90 % by {steps(self.p90_steps)}')
+        # The calibrated time to arrival where the map has one, then Eq. 6's spread.
+        eta, spread = ((self.eta_steps, 'Eq. 6 90 %') if self.eta_steps is not None
+                       else (self.expected_steps, '90 %'))
+        text = (f'ETA {eta:.0f} steps ({self.seconds(eta):.2f} s), {spread} by '
+                f'{steps(self.p90_steps)}')
         if self.probability is not None:
             text += f', P(reach) {self.probability:.2f}'
         return text
@@ -175,7 +182,7 @@ def forecast_from_fields(labels, values, control_dt: float) -> Forecast:
     try:
         return Forecast(np.array([values[k] for _, k in bins]), values['expected_steps'],
                         int(values['p50_steps']), int(values['p90_steps']), values['log_q'],
-                        values.get('p_reach'), control_dt, goal)
+                        values.get('p_reach'), control_dt, goal, values.get('eta_steps'))
     except KeyError as exc:
         raise ValueError(f'forecast without {exc.args[0]}') from None
 
@@ -240,6 +247,148 @@ def forecast_features(spec, distribution, expected, p50, p90, log_q, states, goa
             'goal_distance': np.linalg.norm(spec.goal_from_state(states) - goals, axis=-1)}
 
 
+def clip_standardise(X: np.ndarray):
+    """
+    Return (low, high, mean, scale, constant, Z) of an (N, F) feature matrix, as the maps fit.
+
+    Each feature is clipped to its 1st..99th percentile (a forecast beyond what the fit saw is
+    treated as the nearest one it saw) and standardised; a constant feature keeps scale 1 and
+    is flagged in ``constant``.
+    """
+    low, high = np.percentile(X, 1, axis=0), np.percentile(X, 99, axis=0)
+    clipped = np.clip(X, low, high)
+    mean, scale = clipped.mean(0), clipped.std(0)
+    constant = scale <= 1e-12 * np.maximum(1.0, np.abs(mean))
+    scale = np.where(constant, 1.0, scale)
+    return low, high, mean, scale, constant, (clipped - mean) / scale
+
+
+# The steps to first arrival grow where P(reach) falls: the signs of ``FEATURES`` reversed.
+ETA_SIGNS = {name: -sign for name, (sign, _) in FEATURES.items()}
+# On maze2d_stochastic's held-out goals these three ranked the observed steps best
+# (docs/RESULTS.md, "Reach forecast"); more features did not help.
+DEFAULT_ETA_FEATURES = ('log_q', 'goal_distance', 'expected_steps')
+
+
+class EtaMap:
+    """
+    The steps to first arrival given arrival, from the forecast's features, fitted on rollouts.
+
+        log(1 + eta) = bias + sum_f weight_f * (clip(x_f, low_f, high_f) - mean_f) / scale_f
+
+    Eq. 6's mean is the mean offset at which the state *is* the goal; for a policy that
+    arrives and stays, that mass spreads over every step after the arrival, so it overstates
+    the time to arrival several times (on the maze 33 against 8 observed). This map is fitted
+    by sign-constrained least squares on the steps observed in held-out rollouts that reached
+    their goal (``ETA_SIGNS``: it never falls as the goal gets farther or as Eq. 6's own steps
+    grow, never rises with log Q). It is stored in the calibration file (key ``eta``).
+    """
+
+    def __init__(self, features, low, high, mean, scale, weight, bias: float,
+                 meta: dict | None = None):
+        self.features = tuple(str(f) for f in features)
+        unknown = [f for f in self.features if f not in ETA_SIGNS]
+        if not self.features or unknown:
+            raise ValueError(f'unknown ETA feature(s) {unknown or "(none)"}: this version '
+                             f'computes {", ".join(ETA_SIGNS)}')
+        n = len(self.features)
+
+        def column(values, name, none=None):
+            # JSON has no infinity: an open clip bound is stored as null (``none``).
+            try:
+                out = np.array([none if v is None else v for v in values], dtype=np.float64)
+            except (TypeError, ValueError):
+                out = np.empty(0)
+            if out.shape != (n,) or np.any(np.isnan(out)) or (
+                    none is None and not np.all(np.isfinite(out))):
+                raise ValueError(f'ETA map {name} must hold {n} finite numbers')
+            return out
+        self.low, self.high = column(low, 'low', -np.inf), column(high, 'high', np.inf)
+        self.mean, self.scale = column(mean, 'mean'), column(scale, 'scale')
+        self.weight = column(weight, 'weight')
+        if np.any(self.low > self.high) or np.any(self.scale <= 0):
+            raise ValueError('ETA map bounds must have low <= high and scales > 0')
+        wrong = [f for f, w in zip(self.features, self.weight) if w * ETA_SIGNS[f] < 0]
+        if wrong:
+            raise ValueError(f'ETA map weights of {wrong} have the sign that would make the '
+                             f'ETA move against them')
+        self.bias = float(bias)
+        if not math.isfinite(self.bias):
+            raise ValueError('ETA map bias must be finite')
+        self.meta = dict(meta or {})
+        self._rows = list(zip(self.low.tolist(), self.high.tolist(), self.mean.tolist(),
+                              (self.weight / self.scale).tolist()))
+
+    def predict(self, values: dict) -> np.ndarray:
+        """ETA in steps of N rows (a dict of feature arrays)."""
+        missing = [f for f in self.features if f not in values]
+        if missing:
+            raise ValueError(f'ETA map needs the features {missing}')
+        x = np.stack([np.asarray(values[f], np.float64).ravel() for f in self.features], 1)
+        index = self.bias + ((np.clip(x, self.low, self.high) - self.mean) / self.scale) \
+            @ self.weight
+        return np.expm1(np.maximum(index, 0.0))
+
+    def steps_one(self, values) -> float:
+        """ETA in steps of one row, ``values`` in ``features`` order (floats)."""
+        index = self.bias
+        for v, (lo, hi, mu, w) in zip(values, self._rows):
+            index += w * (min(max(float(v), lo), hi) - mu)
+        return math.expm1(max(index, 0.0))
+
+    @classmethod
+    def fit(cls, values: dict, steps, features=DEFAULT_ETA_FEATURES,
+            meta: dict | None = None) -> 'EtaMap':
+        """Fit on (features, observed steps to first arrival > 0) of reached goals."""
+        from scipy.optimize import lsq_linear
+        features = tuple(features)
+        unknown = [f for f in features if f not in ETA_SIGNS]
+        if unknown or not features:
+            raise ValueError(f'unknown ETA feature(s) {unknown or "(none)"}: choose from '
+                             f'{", ".join(ETA_SIGNS)}')
+        X = np.stack([np.asarray(values[f], np.float64).ravel() for f in features], axis=1)
+        y = np.asarray(steps, dtype=np.float64).ravel()
+        if X.shape[0] != y.size or y.size < len(features) + 2:
+            raise ValueError(f'fitting an ETA needs more reached goals than features + 1, got '
+                             f'{y.size} for {len(features)} features')
+        if not np.all(np.isfinite(X)) or not np.all(np.isfinite(y)) or np.any(y < 0):
+            raise ValueError('fitting an ETA needs finite features and steps >= 0')
+        low, high, mean, scale, constant, Z = clip_standardise(X)
+        signs = np.array([ETA_SIGNS[f] for f in features], dtype=np.float64)[~constant]
+        target = np.log1p(y)
+        fit = lsq_linear(np.c_[Z[:, ~constant], np.ones(y.size)], target,
+                         bounds=(np.r_[np.where(signs > 0, 0.0, -np.inf), -np.inf],
+                                 np.r_[np.where(signs < 0, 0.0, np.inf), np.inf]))
+        weight = np.zeros(len(features))
+        weight[~constant] = fit.x[:-1]
+        bias = float(fit.x[-1])
+        residual = target - (Z @ weight + bias)
+        info = {'goals': int(y.size), 'mean_steps': float(y.mean()),
+                'rms_log_residual': float(np.sqrt(np.mean(residual ** 2)))}
+        return cls(features, low, high, mean, scale, weight, bias, {**(meta or {}), **info})
+
+    def to_json(self) -> dict:
+        finite = lambda a: [None if not math.isfinite(v) else v for v in a.tolist()]  # noqa
+        return {'target': 'steps to first arrival, given arrival within the episode',
+                'map': 'eta = expm1(max(0, bias + sum_f weight_f * (clip(x_f, low_f, high_f) '
+                       '- mean_f) / scale_f))',
+                **self.meta, 'features': list(self.features), 'low': finite(self.low),
+                'high': finite(self.high), 'mean': self.mean.tolist(),
+                'scale': self.scale.tolist(), 'weight': self.weight.tolist(), 'bias': self.bias}
+
+    @classmethod
+    def from_json(cls, data: dict) -> 'EtaMap':
+        if not isinstance(data, dict):
+            raise ValueError('its eta entry is not an object')
+        keys = {'features', 'low', 'high', 'mean', 'scale', 'weight', 'bias', 'map'}
+        try:
+            return cls(data['features'], data['low'], data['high'], data['mean'],
+                       data['scale'], data['weight'], data['bias'],
+                       {k: v for k, v in data.items() if k not in keys})
+        except KeyError as exc:
+            raise ValueError(f'its eta entry has no {exc.args[0]!r}') from None
+
+
 class CalibrationMap:
     """
     P(goal reached within an episode's length) from the forecast's features, fitted on rollouts.
@@ -258,7 +407,8 @@ class CalibrationMap:
 
     def __init__(self, knots, probability, meta: dict | None = None,
                  features=('log_q',), low=None, high=None, mean=None, scale=None,
-                 weight=None, bias: float = 0.0):
+                 weight=None, bias: float = 0.0, eta: EtaMap | None = None):
+        self.eta = eta  # the calibrated ETA fitted with this map, if any
         x = np.asarray(knots, dtype=np.float64).ravel()
         y = np.asarray(probability, dtype=np.float64).ravel()
         if x.size == 0 or x.shape != y.shape:
@@ -411,12 +561,7 @@ class CalibrationMap:
                              f'{X.shape[0]} and {y.size}')
         if not np.all(np.isfinite(X)) or not np.all((y == 0) | (y == 1)):
             raise ValueError('fitting needs finite features and 0/1 successes')
-        low, high = np.percentile(X, 1, axis=0), np.percentile(X, 99, axis=0)
-        clipped = np.clip(X, low, high)
-        mean, scale = clipped.mean(0), clipped.std(0)
-        constant = scale <= 1e-12 * np.maximum(1.0, np.abs(mean))
-        scale = np.where(constant, 1.0, scale)
-        Z = (clipped - mean) / scale
+        low, high, mean, scale, constant, Z = clip_standardise(X)
         signs = np.array([FEATURES[f][0] for f in features], dtype=np.float64)
         fitted = [f for f, c in zip(features, constant) if not c]
         info = {'pairs': int(y.size), 'success_rate': float(y.mean())}
@@ -475,6 +620,8 @@ class CalibrationMap:
                     'weight': None if self.identity else self.weight.tolist(),
                     'bias': self.bias,
                     'score_knots': self.knots.tolist(), 'probability': self.probability.tolist()})
+        if self.eta is not None:
+            out['eta'] = self.eta.to_json()
         return out
 
     def save(self, path: str | Path) -> None:
@@ -502,7 +649,7 @@ class CalibrationMap:
                              f'{LEGACY_FORMAT}) file (format {fmt!r}); refit it with '
                              f'`{refit}`')
         keys = {'format', 'log_q', 'score_knots', 'probability', 'features', 'low', 'high',
-                'mean', 'scale', 'weight', 'bias', 'map', 'feature'}
+                'mean', 'scale', 'weight', 'bias', 'map', 'feature', 'eta'}
         meta = {k: v for k, v in data.items() if k not in keys}
         try:
             if fmt == LEGACY_FORMAT:  # knots of log Q: the identity index
@@ -515,10 +662,11 @@ class CalibrationMap:
 
             def bound(values, inf):
                 return None if values is None else [inf if v is None else v for v in values]
+            eta = None if data.get('eta') is None else EtaMap.from_json(data['eta'])
             return cls(data['score_knots'], data['probability'], meta, data['features'],
                        bound(data.get('low'), -np.inf), bound(data.get('high'), np.inf),
                        data.get('mean'), data.get('scale'), data.get('weight'),
-                       data.get('bias', 0.0))
+                       data.get('bias', 0.0), eta)
         except (KeyError, TypeError, ValueError) as exc:
             what = f'no {exc.args[0]!r}' if isinstance(exc, KeyError) else exc
             raise ValueError(f'calibration map {path}: {what}') from None
@@ -578,9 +726,10 @@ class ReachForecaster:
         gap = np.asarray(state, dtype=np.float64)[self._relabel_from] + folded[4]
         return math.sqrt(folded[3] + float(gap @ gap))
 
-    def _probability_one(self, state, folded, dist, expected, p50, p90, log_q) -> float:
+    def _values(self, names, state, folded, dist, expected, p50, p90, log_q) -> list[float]:
+        """The features ``names`` of one forecast, as floats in that order."""
         values = []
-        for name in self.calibration.features:
+        for name in names:
             if name == 'log_q':
                 values.append(log_q)
             elif name == 'goal_distance':
@@ -591,9 +740,9 @@ class ReachForecaster:
                 values.append(float(dist[-1]))
             elif name == 'p50_steps':
                 values.append(float(p50))
-            else:  # p90_steps (CalibrationMap admits only FEATURES)
+            else:  # p90_steps (the maps admit only FEATURES)
                 values.append(float(p90))
-        return self.calibration.probability_one(values)
+        return values
 
     def forecast(self, state, action, goal=None) -> Forecast | None:
         """Forecast for (state, action) and the goal of ``set_goal`` (or a ``fold``ed one)."""
@@ -609,12 +758,17 @@ class ReachForecaster:
         if not math.isfinite(float(log_q[0] + expected[0])):
             self.non_finite += 1
             return None
-        probability = None
+        probability = eta = None
         if self.calibration is not None:
-            probability = self._probability_one(state, folded, dist[0], float(expected[0]),
-                                                int(p50[0]), int(p90[0]), float(log_q[0]))
+            row = (state, folded, dist[0], float(expected[0]), int(p50[0]), int(p90[0]),
+                   float(log_q[0]))
+            probability = self.calibration.probability_one(
+                self._values(self.calibration.features, *row))
+            if self.calibration.eta is not None:
+                eta = self.calibration.eta.steps_one(
+                    self._values(self.calibration.eta.features, *row))
         return Forecast(dist[0], float(expected[0]), int(p50[0]), int(p90[0]),
-                        float(log_q[0]), probability, float(self.spec.control_dt))
+                        float(log_q[0]), probability, float(self.spec.control_dt), None, eta)
 
     def features(self, states, goals, summary) -> dict:
         """``forecast_features`` of N rows from ``summarise``'s output for them."""

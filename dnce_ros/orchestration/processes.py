@@ -19,6 +19,9 @@ MODULES = {'sim_bridge': 'sim_bridge.node', 'policy_node': 'dnce_ros.nodes.polic
            'bag_recorder': 'dnce_ros.nodes.recorder'}
 
 
+_CLEANED_DOMAINS: set[str] = set()
+
+
 def ros_environment(domain_id: int | None = None) -> dict[str, str]:
     """Return this environment with DDS kept on loopback and a domain id of its own."""
     env = dict(os.environ)
@@ -26,8 +29,12 @@ def ros_environment(domain_id: int | None = None) -> dict[str, str]:
     if domain_id is not None:
         env['ROS_DOMAIN_ID'] = str(domain_id)
     env.setdefault('ROS_DOMAIN_ID', str(domain_id_for(os.getpid())))
-    if env['ROS_DOMAIN_ID'].isdigit():
-        remove_stale_ports(int(env['ROS_DOMAIN_ID']))  # before the nodes start: see dds_shm
+    domain = env['ROS_DOMAIN_ID']
+    if domain.isdigit() and domain not in _CLEANED_DOMAINS:
+        # Once, before this process starts the domain's first node (sim_bridge.dds_shm); a
+        # later call may come while nodes of the domain start, and must not race them.
+        _CLEANED_DOMAINS.add(domain)
+        remove_stale_ports(int(domain))
     env.setdefault('MUJOCO_GL', 'egl')
     env['PYTHONUNBUFFERED'] = '1'
     return env
