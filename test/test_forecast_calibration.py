@@ -222,8 +222,8 @@ def test_the_eta_fit_recovers_a_known_law_and_ignores_a_useless_feature():
     assert abs(per_unit['expected_steps']) < 0.002
     fresh, truth = draw_eta(500, rng, noise=0.0)
     np.testing.assert_allclose(eta.predict(fresh), truth, rtol=0.03, atol=0.15)
-    assert eta.meta['goals'] == 3000 and eta.meta['rms_log_residual'] == pytest.approx(0.05,
-                                                                                        abs=0.01)
+    assert eta.meta['goals'] == 3000
+    assert eta.meta['rms_log_residual'] == pytest.approx(0.05, abs=0.01)
 
 
 def test_the_eta_never_moves_against_its_features():

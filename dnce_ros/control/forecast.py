@@ -727,7 +727,7 @@ class ReachForecaster:
         return math.sqrt(folded[3] + float(gap @ gap))
 
     def _values(self, names, state, folded, dist, expected, p50, p90, log_q) -> list[float]:
-        """The features ``names`` of one forecast, as floats in that order."""
+        """Return the features ``names`` of one forecast, as floats in that order."""
         values = []
         for name in names:
             if name == 'log_q':
