@@ -21,6 +21,32 @@ def test_eq6_weights_bins_by_the_geometric_prior_with_the_catch_all_last():
     np.testing.assert_allclose(calibration.eq6_distribution(ratios * 7.0, 0.99), out)
 
 
+def test_the_horizon_law_by_hand_and_against_the_replays_own_draws():
+    # gamma = 0.5, 3 steps left, h = 3: P(dt) ~ 0.5, 0.25, 0.125 -> 4/7, 2/7, 1/7 (dt = 3 is
+    # the catch-all); 1 step left: dt = 1 surely.
+    law = calibration.horizon_offset_law(3, 0.5, [3, 1])
+    np.testing.assert_allclose(law, [[4 / 7, 2 / 7, 1 / 7], [1.0, 0.0, 0.0]])
+    # What training.replay draws, binned, against the law (4 standard errors per bin).
+    from training.replay import sample_future_offsets
+    remaining = np.repeat([2, 7, 20, 50], 20000)
+    dt = sample_future_offsets(remaining, 0.9, np.random.default_rng(3))
+    law = calibration.horizon_offset_law(11, 0.9, remaining)
+    for n in (2, 7, 20, 50):
+        rows = remaining == n
+        seen = np.bincount(np.minimum(dt[rows], 11) - 1, minlength=11) / rows.sum()
+        p = law[rows][0]
+        assert np.all(np.abs(seen - p) <= 4 * np.sqrt(p * (1 - p) / rows.sum()) + 1e-12), n
+    # Equal ratios leave Eq. 6 at the prior it is given; the likelihood by hand.
+    prior = calibration.horizon_offset_law(3, 0.5, [3, 3])
+    np.testing.assert_allclose(calibration.eq6_distribution(np.ones((2, 3)), 0.5, prior), prior)
+    assert calibration.offset_log_likelihood(prior, [1, 5]) == pytest.approx(
+        (np.log(4 / 7) + np.log(1 / 7)) / 2)
+    with pytest.raises(ValueError, match='whole numbers'):
+        calibration.horizon_offset_law(3, 0.5, [0])
+    with pytest.raises(ValueError, match='prior must hold 3'):
+        calibration.eq6_distribution(np.ones((2, 3)), 0.5, [0.5, 0.5])
+
+
 @pytest.mark.parametrize('ratios, gamma, match', [
     ([[1.0, -1.0]], 0.9, '>= 0'),
     ([[1.0, np.nan]], 0.9, 'finite'),

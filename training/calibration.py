@@ -36,19 +36,56 @@ def geometric_prior(bins: int, gamma: float) -> np.ndarray:
     return prior
 
 
+def horizon_offset_law(bins: int, gamma: float, remaining) -> np.ndarray:
+    """
+    P(H = k | n steps remain in the episode) under the replay's relabelling, per row.
+
+    The replay draws the offset of a future-state goal as dt in {1..n} with P(dt) ~ gamma^dt
+    (``training.replay.sample_future_offsets``); binned as Eq. 6's bins, the catch-all holding
+    P(dt >= h). ``remaining`` (N,) are the n of the rows (integers >= 1). This is what the
+    offset is *before* looking at the goal: Eq. 6's posterior can only be more informative
+    than it if the critic's per-bin ratios carry information about the offset.
+    """
+    if int(bins) != bins or bins < 2:
+        raise ValueError(f'bins must be an integer >= 2 (the last is the catch-all), got {bins}')
+    _check_gamma(gamma)
+    n = np.asarray(remaining, dtype=np.float64).ravel()
+    if n.size == 0 or np.any(n < 1) or np.any(n != np.round(n)) or not np.all(np.isfinite(n)):
+        raise ValueError('remaining must hold whole numbers of steps >= 1')
+    h = int(bins)
+    k = np.arange(1, h, dtype=np.float64)
+    # P(dt = k) = gamma^k (1 - gamma) / (gamma (1 - gamma^n)) for k <= n.
+    total = gamma * (1.0 - gamma ** n)
+    law = np.where(k[None] <= n[:, None], gamma ** k[None] * (1.0 - gamma), 0.0) / total[:, None]
+    return np.concatenate([law, np.clip(1.0 - law.sum(1, keepdims=True), 0.0, 1.0)], axis=1)
+
+
+def offset_log_likelihood(distributions, true_offsets) -> float:
+    """Mean log P(true bin) of (N, h) offset distributions (offsets >= h: the catch-all)."""
+    dist = np.asarray(distributions, dtype=np.float64)
+    offsets = np.asarray(true_offsets, dtype=np.float64).ravel()
+    if dist.ndim != 2 or offsets.shape != (dist.shape[0],):
+        raise ValueError(f'need (N, h) distributions and N offsets, got {dist.shape} and '
+                         f'{offsets.shape}')
+    true_bins = (np.minimum(offsets, dist.shape[1]) - 1).astype(np.int64)
+    return float(np.mean(np.log(np.maximum(dist[np.arange(dist.shape[0]), true_bins],
+                                           1e-300))))
+
+
 def _check_gamma(gamma):
     if not isinstance(gamma, (int, float, np.floating)) or not 0.0 < float(gamma) < 1.0:
         raise ValueError(f'gamma must be a number in (0, 1), got {gamma!r}')
 
 
-def eq6_distribution(ratios, gamma: float) -> np.ndarray:
+def eq6_distribution(ratios, gamma: float, prior=None) -> np.ndarray:
     """
     Eq. 6: P(H = k | s, a, g) = w_k P(k) / sum_k' w_k' P(k'), per row.
 
     ``ratios`` is (N, h) (or any leading shape, bins last): the critic's per-bin density
     ratios w = C / (1 - C) = exp(logit), the last bin the catch-all. The prior P(k) is the
-    paper's geometric one (``geometric_prior``). Rows sum to one. A row whose ratios are all
-    zero carries no information about the offset and is refused, as are negative or
+    paper's geometric one (``geometric_prior``) unless ``prior`` gives another, (h,) or one
+    row per row of ``ratios`` (e.g. ``horizon_offset_law``). Rows sum to one. A row whose
+    ratios are all zero carries no information about the offset and is refused, as are negative or
     non-finite ratios.
     """
     w = np.asarray(ratios, dtype=np.float64)
@@ -59,7 +96,13 @@ def eq6_distribution(ratios, gamma: float) -> np.ndarray:
                          'large logits normalise in log space first)')
     if np.any(w < 0):
         raise ValueError('ratios must be >= 0 (they are density ratios C / (1 - C))')
-    weighted = w * geometric_prior(w.shape[-1], gamma)
+    if prior is None:
+        prior = geometric_prior(w.shape[-1], gamma)
+    prior = np.asarray(prior, dtype=np.float64)
+    if prior.shape[-1] != w.shape[-1] or not np.all(np.isfinite(prior)) or np.any(prior < 0):
+        raise ValueError(f'prior must hold {w.shape[-1]} finite probabilities >= 0 per row, '
+                         f'got shape {prior.shape}')
+    weighted = w * prior
     total = weighted.sum(-1, keepdims=True)
     if np.any(total <= 0):
         rows = np.argwhere(total[..., 0] <= 0)[:5].tolist()

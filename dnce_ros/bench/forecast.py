@@ -135,7 +135,9 @@ def relabelled_pairs(forecaster: ReachForecaster, rollouts: list[Rollout], n: in
     Eq. 6 distributions and true offsets of ``n`` (state, action, future-state goal) pairs.
 
     Drawn as ``training.replay.EpisodeReplay.sample`` draws them: an episode, a step t
-    uniform in it, an offset dt in {1..T-t} with P(dt) ~ gamma^dt.
+    uniform in it, an offset dt in {1..T-t} with P(dt) ~ gamma^dt. Returns the distributions,
+    the offsets, whether each state is before its episode's first success, and T - t (the
+    steps the offset was drawn from).
     """
     from training.replay import sample_future_offsets
     spec = forecaster.spec
@@ -152,7 +154,7 @@ def relabelled_pairs(forecaster: ReachForecaster, rollouts: list[Rollout], n: in
     # Pairs whose state is before the episode's first success (the approach, not the hold).
     before = np.array([rollouts[e].success_step is None or i < rollouts[e].success_step
                        for e, i in zip(episodes, t)])
-    return dist, dt, before
+    return dist, dt, before, steps - t
 
 
 def fit_calibration(task: str, checkpoint: str = '', goals: int = 1000, seed: int = 1000,
@@ -293,8 +295,15 @@ def quality_figures(task: str, checkpoint: str = '', goals: int = 500, pairs: in
         raise ValueError('; '.join(warnings))
     rollouts = collect_rollouts(task, path, goals, seed, progress)
     rows = onset(forecaster, rollouts)
-    dist, dt, before = relabelled_pairs(forecaster, rollouts, pairs, seed)
+    dist, dt, before, remaining = relabelled_pairs(forecaster, rollouts, pairs, seed)
     offsets = calibration.offset_ece(dist, dt, bins=10)
+    # What the offset is before the goal is looked at (the relabelling's own law given the
+    # steps left), and Eq. 6 with that law as its prior: is there offset information in the
+    # critic's bins beyond it? (mean log-likelihood of the true bin, higher is better)
+    law = calibration.horizon_offset_law(forecaster.bins, forecaster.gamma, remaining)
+    ratios = dist / forecaster.prior
+    eq6_law = calibration.eq6_distribution(ratios / ratios.max(1, keepdims=True),
+                                           forecaster.gamma, law)
     approach = (calibration.offset_ece(dist[before], dt[before], bins=10)['ece']
                 if before.sum() >= 10 else float('nan'))
     reached = rows['success'] & (rows['steps'] > 0)
@@ -302,6 +311,11 @@ def quality_figures(task: str, checkpoint: str = '', goals: int = 500, pairs: in
         'task': task, 'goals': goals, 'success_rate': float(rows['success'].mean()),
         'eq6_offset_ece': offsets['ece'], 'eq6_pairs': int(pairs),
         'eq6_offset_ece_approach': approach, 'eq6_pairs_approach': int(before.sum()),
+        'eq6_offset_log_likelihood': calibration.offset_log_likelihood(dist, dt),
+        'horizon_law_offset_ece': calibration.offset_ece(law, dt, bins=10)['ece'],
+        'horizon_law_offset_log_likelihood': calibration.offset_log_likelihood(law, dt),
+        'eq6_horizon_law_offset_ece': calibration.offset_ece(eq6_law, dt, bins=10)['ece'],
+        'eq6_horizon_law_offset_log_likelihood': calibration.offset_log_likelihood(eq6_law, dt),
         'eta_spearman': spearman(rows['expected'][reached], rows['steps'][reached]),
         'eta_goals': int(reached.sum()),
         'eta_spearman_calibrated': spearman(rows['eta'][reached], rows['steps'][reached])
@@ -651,7 +665,10 @@ def print_table(f: dict) -> None:
         return f'{v:.3f}' if isinstance(v, float) else ('-' if v is None else str(v))
     print(f'reach forecast, {f["task"]}: {f["goals"]} held-out goals')
     for key in ('success_rate', 'eq6_offset_ece', 'eq6_pairs', 'eq6_offset_ece_approach',
-                'eq6_pairs_approach', 'p_reach_ece', 'p_reach_ece_if_calibrated',
+                'eq6_pairs_approach', 'eq6_offset_log_likelihood', 'horizon_law_offset_ece',
+                'horizon_law_offset_log_likelihood', 'eq6_horizon_law_offset_ece',
+                'eq6_horizon_law_offset_log_likelihood', 'p_reach_ece',
+                'p_reach_ece_if_calibrated',
                 'p_reach_log_loss', 'p_reach_auc', 'env_goals', 'env_goals_success_rate',
                 'p_reach_ece_env_goals', 'p_reach_ece_if_calibrated_env_goals',
                 'p_reach_log_loss_env_goals', 'p_reach_auc_env_goals', 'eta_spearman', 'eta_goals',
