@@ -89,6 +89,7 @@ def test_forecasts_are_stamped_by_their_observation_and_unlikely_goals_refused(t
                 assert f.distribution.sum() == pytest.approx(1.0, abs=1e-6)
                 assert 1 <= f.p50_steps <= f.p90_steps <= f.bins
                 assert f.probability is not None and 0.0 <= f.probability <= 1.0
+                assert f.eta_steps is not None and f.eta_steps >= 0.0  # the shipped map has one
                 assert f.goal_position == pytest.approx(first)
             sphere = [m for m in w.markers if m.id == 0][-1]
             assert sphere.type == Marker.SPHERE and sphere.header.frame_id == 'world'

@@ -330,6 +330,8 @@ def test_outcomes_cancel_stop_and_twist(tmp_path):
         end = op.wait_end(seen, group)
         wait_until(lambda: len(op.outcomes) >= 4, 10.0, op.spin, group, 'outcome')
         assert end['success'] and op.outcomes[3]['outcome'] == 'reached'
+        # Each topic is its own writer: the episode's twists may come after its outcome.
+        wait_until(lambda: len(op.twists) > twists, 10.0, op.spin, group, 'its twists')
         speeds = [np.linalg.norm([t.twist.linear.x, t.twist.linear.y, t.twist.linear.z])
                   for t in op.twists[twists:]]
         assert max(speeds) <= 0.5 + 1e-9 and max(speeds) > 0.05
