@@ -219,19 +219,32 @@ def _outlet(tmp_path, node, probability, current=None):
 
 @pytest.mark.parametrize('reject', [False, True])
 def test_an_unlikely_goal_is_warned_about_and_refused_when_asked(tmp_path, caplog, reject):
+    import time
+
+    from sim_bridge import wire
     node = FakeNode(reject_unreachable=reject, min_reach_probability=0.5)
     outlet = _outlet(tmp_path, node, 0.2)
     try:
         goal = [1.30, 0.75, 0.55]
         assert outlet.check_goal(goal)  # no state yet: nothing to forecast from, accepted
-        outlet.after_action(np.array([1.34, 0.75, 0.53, 0, 0, 0, 0, 0, 0, 0.0]), None, None)
+        state = np.array([1.34, 0.75, 0.53, 0, 0, 0, 0, 0, 0, 0.0])
+        outlet.after_action(state, None, None)
         with caplog.at_level(logging.WARNING, 'fake_policy_node'):
             accepted = outlet.check_goal(goal)
-        assert accepted is not reject
+            assert accepted is not reject
+            assert outlet.refused == int(reject)
+            if not reject:
+                # Only warned about: decided off the executor thread, at the goal's first
+                # forecast (check_goal did no numerics and logged nothing).
+                assert not caplog.records
+                outlet.new_goal(goal, wire.time_from_seconds(0))
+                outlet.after_action(state, np.zeros(4), wire.time_from_seconds(1))
+                deadline = time.monotonic() + 5
+                while not caplog.records and time.monotonic() < deadline:
+                    time.sleep(0.01)
         text = caplog.records[-1].getMessage()
         assert 'P(reach) 0.20 < min_reach_probability 0.5' in text and 'ETA' in text
         assert ('goal refused, keeping the previous one' in text) is reject
-        assert outlet.refused == int(reject)
         node.params['min_reach_probability'] = 0.1  # runtime: taken at the next goal
         caplog.clear()
         assert outlet.check_goal(goal) and not caplog.records
@@ -263,6 +276,44 @@ def test_forecasts_are_published_off_the_action_path_every_n_steps(tmp_path):
         assert markers[0].color.r == markers[0].color.g  # grey: no forecast yet
         assert 'P(reach) 0.90' in markers[-1].text
         assert outlet.diagnostics()['forecasts'] == 3
+    finally:
+        outlet.close()
+
+
+def test_a_new_goal_leaves_its_numerics_and_marker_to_the_worker(tmp_path):
+    # A goal flood measured the goal's folds and markers at over half of the executor
+    # thread's time: without reject_unreachable a new goal costs that thread neither.
+    import threading
+    import time
+
+    from sim_bridge import wire
+    node = FakeNode()
+    outlet = _outlet(tmp_path, node, 0.9)
+    where = []
+    fold = outlet.forecaster.fold
+    outlet.forecaster.fold = lambda goal: (where.append(('fold', threading.current_thread())),
+                                           fold(goal))[1]
+    markers = outlet.marker_pub
+    outlet.marker_pub = type('Pub', (), {'publish': lambda _self, msg: (
+        where.append(('marker', threading.current_thread())), markers.publish(msg))})()
+    try:
+        goal = [1.30, 0.75, 0.55]
+        outlet.observe(np.array([1.34, 0.75, 0.53, 0, 0, 0, 0, 0, 0, 0.0]))
+        assert outlet.check_goal(goal)
+        outlet.new_goal(goal, wire.time_from_seconds(0))
+        outlet.after_action(np.array([1.34, 0.75, 0.53, 0, 0, 0, 0, 0, 0, 0.0]), np.zeros(4),
+                            wire.time_from_seconds(1))
+        deadline = time.monotonic() + 5
+        while outlet.published < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        kinds = [k for k, _ in where]
+        assert 'fold' in kinds and kinds.count('marker') >= 2
+        assert all(thread.name == 'reach_forecast' for _, thread in where)
+        # With reject_unreachable the goal is decided, so folded, before it is taken.
+        node.params['reject_unreachable'] = True
+        where.clear()
+        assert outlet.check_goal([1.20, 0.70, 0.50])
+        assert [(k, t) for k, t in where] == [('fold', threading.current_thread())]
     finally:
         outlet.close()
 

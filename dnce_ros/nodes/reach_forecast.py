@@ -5,9 +5,12 @@ After policy_node has published an action it hands (state, action, stamp) to
 ``ReachForecastOutlet.after_action``, which only stores them; a worker thread runs the numpy
 critic (``dnce_ros.control.forecast``) and publishes, so the action's latency does not
 change. A forecast is made for the first observation after each new goal and then every
-``forecast_every`` control steps. ``check_goal`` runs on a new goal (synchronously, goals are
-rare): below ``min_reach_probability`` it warns with the forecast, and with
-``reject_unreachable`` it refuses the goal. Wire formats: README, "Reach forecast".
+``forecast_every`` control steps. A goal's first forecast below ``min_reach_probability``
+draws a warning that names it. With ``reject_unreachable``, ``check_goal`` decides on the
+goal before it is taken (synchronously, so on the executor thread) and refuses it. Without,
+a new goal costs the executor thread no numerics at all: the goal is folded into the critic
+by the worker (a goal flood measured the folds at half the control thread's time). Wire
+formats: README, "Reach forecast".
 """
 from __future__ import annotations
 
@@ -119,6 +122,8 @@ class ReachForecastOutlet:
         self.last_forecast = None
         self.steps = 0
         self.goal_serial = 0  # which goal a queued forecast belongs to
+        self._fold_key, self._fold = None, None  # the last goal folded, for which critic
+        self._marker_stamp = None  # a new goal's marker is due (stamped so)
         self._job = None
         self._cv = threading.Condition()
         self._stop = False
@@ -131,45 +136,61 @@ class ReachForecastOutlet:
 
     # -- goals (executor thread) ----------------------------------------------------------
     def check_goal(self, position) -> bool:
-        """Return False when the goal is to be refused; warn when it looks unreachable."""
+        """Return False when the goal is to be refused (only with ``reject_unreachable``)."""
         forecaster = self.forecaster
-        if (forecaster is None or forecaster.calibration is None or self.last_state is None
+        if (not self.node.get_parameter('reject_unreachable').value or forecaster is None
+                or forecaster.calibration is None or self.last_state is None
                 or self.spec.goal_position_problem(position)):
-            return True  # nothing to forecast from (an invalid goal is refused elsewhere)
+            return True  # nothing to decide now (an invalid goal is refused elsewhere)
         goal = self.spec.goal_from_position(position)
         action = self.act(np.concatenate([self.last_state, goal])[None])[0]
-        forecast = forecaster.forecast(self.last_state, action, forecaster.fold(goal))
+        forecast = forecaster.forecast(self.last_state, action, self._folded(forecaster, goal))
         if forecast is None:
             self._non_finite()
             return True
-        minimum = float(self.node.get_parameter('min_reach_probability').value)
-        if forecast.probability >= minimum:
+        text = self._unlikely(forecast, position)
+        if text is None:
             return True
+        self.refused += 1
+        self.node.get_logger().warning(f'goal refused, keeping the previous one: {text}')
+        return False
+
+    def _unlikely(self, forecast, position) -> str | None:
+        """Return the warning for a forecast below ``min_reach_probability``, else None."""
+        minimum = float(self.node.get_parameter('min_reach_probability').value)
+        if forecast.probability is None or forecast.probability >= minimum:
+            return None
         where = np.round(np.asarray(position, float), 3).tolist()
-        text = (f'goal {where} looks unreachable: P(reach) {forecast.probability:.2f} < '
+        return (f'goal {where} looks unreachable: P(reach) {forecast.probability:.2f} < '
                 f'min_reach_probability {minimum:g} ({forecast.label()}, '
                 f'log Q {forecast.log_q:.2f})')
-        if self.node.get_parameter('reject_unreachable').value:
-            self.refused += 1
-            self.node.get_logger().warning(f'goal refused, keeping the previous one: {text}')
-            return False
-        self.node.get_logger().warning(text)
-        return True
+
+    def _folded(self, forecaster, goal):
+        """Return ``forecaster.fold(goal)``, kept for the last goal (check_goal, the worker)."""
+        key = (id(forecaster), goal.tobytes())
+        with self._cv:
+            if self._fold_key == key:
+                return self._fold
+        folded = forecaster.fold(goal)
+        with self._cv:
+            self._fold_key, self._fold = key, folded
+        return folded
 
     def new_goal(self, position, stamp=None) -> None:
         if not self.enabled:
             return
         goal = self.spec.goal_from_position(position)
         with self._cv:
-            if self.forecaster is not None:
-                self.forecaster.set_goal(goal)
             self.goal = goal
             self.goal_position = np.asarray(position, float).copy()
             self.steps = 0
             self.goal_serial += 1
             self.last_forecast = None
             self._job = None
-        self._publish_markers(None, stamp or self.node.get_clock().now().to_msg())
+            # The sphere without a forecast yet, drawn by the worker (a marker is two
+            # publishes: under a goal flood they took a tenth of the executor thread).
+            self._marker_stamp = stamp or self.node.get_clock().now().to_msg()
+            self._cv.notify()
 
     # -- every control step (executor thread): O(1), no numerics -------------------------
     def observe(self, state) -> None:
@@ -184,39 +205,43 @@ class ReachForecastOutlet:
         self.steps += 1
         if due:
             with self._cv:
-                # No forecaster (an actor update without a critic): the job still lets the
-                # worker notice the next update.
-                folded = self.forecaster.goal_repr if self.forecaster is not None else None
-                self._job = (state, action, stamp, self.goal_serial, folded, self.goal_position)
+                # Also without a forecaster (an actor update without a critic): the job lets
+                # the worker notice the next update.
+                self._job = (state, action, stamp, self.goal_serial, self.goal,
+                             self.goal_position)
                 self._cv.notify()
 
     # -- the worker -----------------------------------------------------------------------
     def _work(self) -> None:
         while True:
             with self._cv:
-                while self._job is None and not self._stop:
+                while self._job is None and self._marker_stamp is None and not self._stop:
                     self._cv.wait()
                 if self._stop:
                     return
-                state, action, stamp, serial, goal_repr, position = self._job
-                self._job = None
+                marker, self._marker_stamp = self._marker_stamp, None
+                job, self._job = self._job, None
+            if marker is not None:
+                self._publish_markers(None, marker)
+            if job is None:
+                continue
+            state, action, stamp, serial, goal, position = job
             version = self.current_checkpoint() if self.current_checkpoint else None
             path = version[0] if isinstance(version, tuple) else version
             if path and version != self.version:
                 self.version = version
                 self._reload(path)
-                goal_repr = None  # this step's goal, folded for the new critic
-            if self.forecaster is not None:
-                self.publish_forecast(state, action, stamp, serial, goal_repr, position)
+            forecaster = self.forecaster
+            if forecaster is not None:
+                self.publish_forecast(state, action, stamp, serial,
+                                      self._folded(forecaster, goal), position)
 
     def _reload(self, path: str) -> None:
         forecaster, warnings = load_forecaster(path, self.spec)
         self._warn(warnings)
         with self._cv:
             self.path = path
-            if forecaster is not None and self.goal is not None:
-                forecaster.set_goal(self.goal)
-            self.forecaster = forecaster
+            self.forecaster = forecaster  # goals are folded for it as the worker needs them
 
     def _warn(self, warnings) -> None:
         # The same warnings again (every actor update of a learner) are not repeated.
@@ -246,6 +271,10 @@ class ReachForecastOutlet:
             position = self.goal_position
         if current and (first or self.published % 10 == 0):  # RViz needs few updates
             self._publish_markers(forecast, stamp, position)
+        if first:
+            text = self._unlikely(forecast, position)
+            if text is not None:
+                self.node.get_logger().warning(text)
         return forecast
 
     def _publish_markers(self, forecast, stamp, position=None) -> None:
