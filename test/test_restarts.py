@@ -183,12 +183,21 @@ def test_a_killed_learner_resumes_from_its_checkpoint_and_counts_what_died_with_
 
     def status():
         return read_json(out / 'status.json') or {}
+
+    def both_matched():
+        # Each side matches the other on its own: a volatile reader drops what a writer sent
+        # before the reader knew it, so the burst waits for the learner's side too (its
+        # status counts the publishers it has matched). A restarted learner showed it: its
+        # observations arrived, the actions and episode ends sent right after them did not.
+        publishers = status().get('robots', {}).get('/', {}).get('publishers', {})
+        return feeder.matched() and all(publishers.get(k, 0) >= 1 for k in
+                                        ('observation', 'action', 'episode_end'))
     with ProcessGroup() as group:
         learner = group.start('learner_node', params, env=env, log_dir=tmp_path / 'first')
         wait_until(lambda: status().get('updates') == 20
                    and status().get('checkpoint_updates', -1) > 0, 120.0, feeder.spin, group,
                    'the checkpoint of the bag')
-        wait_until(feeder.matched, 60.0, feeder.spin, group, 'the learner to subscribe')
+        wait_until(both_matched, 60.0, feeder.spin, group, 'the learner to subscribe')
         messages, k = _episode_messages(1, 4, 20, 0, rng)
         feeder.send(messages)
         wait_until(lambda: status().get('env_steps') == 1280, 60.0, feeder.spin, group,
@@ -205,7 +214,7 @@ def test_a_killed_learner_resumes_from_its_checkpoint_and_counts_what_died_with_
         assert first['env_steps'] == 1200 and first['replay_transitions'] == 1200, \
             'the bag must not be read twice'
         assert first['restart']['lost_transitions'] == 80
-        wait_until(feeder.matched, 60.0, feeder.spin, group, 'the learner to subscribe')
+        wait_until(both_matched, 60.0, feeder.spin, group, 'the learner to subscribe')
         messages, _ = _episode_messages(k + 2 * 21, 2, 15, 6, rng)
         feeder.send(messages)
         wait_until(lambda: status().get('env_steps') == 1230, 60.0, feeder.spin, group,
