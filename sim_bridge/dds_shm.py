@@ -58,10 +58,8 @@ def _remove(paths) -> list[str]:
         try:
             path.unlink()
             removed.append(path.name)
-        except FileNotFoundError:
-            pass
         except OSError:
-            pass  # another user's file: theirs to clean
+            pass  # gone already, or another user's file: theirs to clean
     return removed
 
 

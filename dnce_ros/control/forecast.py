@@ -247,6 +247,18 @@ def forecast_features(spec, distribution, expected, p50, p90, log_q, states, goa
             'goal_distance': np.linalg.norm(spec.goal_from_state(states) - goals, axis=-1)}
 
 
+def feature_matrix(values: dict, features, known, what: str) -> np.ndarray:
+    """Return the (N, F) float matrix of ``features`` (names checked against ``known``)."""
+    unknown = [f for f in features if f not in known]
+    if unknown or not features:
+        raise ValueError(f'unknown {what} feature(s) {unknown or "(none)"}: choose from '
+                         f'{", ".join(known)}')
+    missing = [f for f in features if f not in values]
+    if missing:
+        raise ValueError(f'{what} map needs the features {missing}')
+    return np.stack([np.asarray(values[f], np.float64).ravel() for f in features], axis=1)
+
+
 def clip_standardise(X: np.ndarray):
     """
     Return (low, high, mean, scale, constant, Z) of an (N, F) feature matrix, as the maps fit.
@@ -321,10 +333,7 @@ class EtaMap:
 
     def predict(self, values: dict) -> np.ndarray:
         """ETA in steps of N rows (a dict of feature arrays)."""
-        missing = [f for f in self.features if f not in values]
-        if missing:
-            raise ValueError(f'ETA map needs the features {missing}')
-        x = np.stack([np.asarray(values[f], np.float64).ravel() for f in self.features], 1)
+        x = feature_matrix(values, self.features, ETA_SIGNS, 'ETA')
         index = self.bias + ((np.clip(x, self.low, self.high) - self.mean) / self.scale) \
             @ self.weight
         return np.expm1(np.maximum(index, 0.0))
@@ -342,11 +351,7 @@ class EtaMap:
         """Fit on (features, observed steps to first arrival > 0) of reached goals."""
         from scipy.optimize import lsq_linear
         features = tuple(features)
-        unknown = [f for f in features if f not in ETA_SIGNS]
-        if unknown or not features:
-            raise ValueError(f'unknown ETA feature(s) {unknown or "(none)"}: choose from '
-                             f'{", ".join(ETA_SIGNS)}')
-        X = np.stack([np.asarray(values[f], np.float64).ravel() for f in features], axis=1)
+        X = feature_matrix(values, features, ETA_SIGNS, 'ETA')
         y = np.asarray(steps, dtype=np.float64).ravel()
         if X.shape[0] != y.size or y.size < len(features) + 2:
             raise ValueError(f'fitting an ETA needs more reached goals than features + 1, got '
@@ -461,11 +466,7 @@ class CalibrationMap:
     # -- evaluation -----------------------------------------------------------------------
     def _matrix(self, values) -> np.ndarray:
         if isinstance(values, dict):
-            missing = [f for f in self.features if f not in values]
-            if missing:
-                raise ValueError(f'calibration map needs the features {missing}')
-            return np.stack([np.asarray(values[f], np.float64).ravel()
-                             for f in self.features], axis=1)
+            return feature_matrix(values, self.features, FEATURES, 'calibration')
         x = np.asarray(values, dtype=np.float64)
         if len(self.features) == 1 and x.ndim <= 1:
             return x.reshape(-1, 1)
@@ -550,11 +551,7 @@ class CalibrationMap:
         (zero weights) and P is the shrunk success rate: a constant map.
         """
         features = tuple(features)
-        unknown = [f for f in features if f not in FEATURES]
-        if unknown or not features:
-            raise ValueError(f'unknown calibration feature(s) {unknown or "(none)"}: choose '
-                             f'from {", ".join(FEATURES)}')
-        X = np.stack([np.asarray(values[f], np.float64).ravel() for f in features], axis=1)
+        X = feature_matrix(values, features, FEATURES, 'calibration')
         y = np.asarray(success, dtype=np.float64).ravel()
         if X.shape[0] != y.size or y.size < 2:
             raise ValueError(f'fitting needs >= 2 rows of features and successes, got '
@@ -726,22 +723,22 @@ class ReachForecaster:
         gap = np.asarray(state, dtype=np.float64)[self._relabel_from] + folded[4]
         return math.sqrt(folded[3] + float(gap @ gap))
 
-    def _values(self, names, state, folded, dist, expected, p50, p90, log_q) -> list[float]:
-        """Return the features ``names`` of one forecast, as floats in that order."""
-        values = []
+    def _values(self, names, state, folded, dist, expected, p50, p90, log_q) -> dict:
+        """Return the features ``names`` of one forecast, as floats."""
+        values = {}
         for name in names:
             if name == 'log_q':
-                values.append(log_q)
+                values[name] = log_q
             elif name == 'goal_distance':
-                values.append(self.goal_distance(state, folded))
+                values[name] = self.goal_distance(state, folded)
             elif name == 'expected_steps':
-                values.append(expected)
+                values[name] = expected
             elif name == 'catch_all':
-                values.append(float(dist[-1]))
+                values[name] = float(dist[-1])
             elif name == 'p50_steps':
-                values.append(float(p50))
+                values[name] = float(p50)
             else:  # p90_steps (the maps admit only FEATURES)
-                values.append(float(p90))
+                values[name] = float(p90)
         return values
 
     def forecast(self, state, action, goal=None) -> Forecast | None:
@@ -760,13 +757,14 @@ class ReachForecaster:
             return None
         probability = eta = None
         if self.calibration is not None:
-            row = (state, folded, dist[0], float(expected[0]), int(p50[0]), int(p90[0]),
-                   float(log_q[0]))
-            probability = self.calibration.probability_one(
-                self._values(self.calibration.features, *row))
-            if self.calibration.eta is not None:
-                eta = self.calibration.eta.steps_one(
-                    self._values(self.calibration.eta.features, *row))
+            cal = self.calibration
+            # Each feature once, for the P(reach) map and the ETA alike.
+            names = dict.fromkeys(cal.features + (cal.eta.features if cal.eta else ()))
+            values = self._values(names, state, folded, dist[0], float(expected[0]),
+                                  int(p50[0]), int(p90[0]), float(log_q[0]))
+            probability = cal.probability_one([values[f] for f in cal.features])
+            if cal.eta is not None:
+                eta = cal.eta.steps_one([values[f] for f in cal.eta.features])
         return Forecast(dist[0], float(expected[0]), int(p50[0]), int(p90[0]),
                         float(log_q[0]), probability, float(self.spec.control_dt), None, eta)
 
