@@ -42,8 +42,9 @@ def flood_goals(task: str, rate: float, seconds: float, seed: int = 0,
     rclpy.init()
     node = rclpy.create_node('goal_flooder')
     pubs = [node.create_publisher(PoseStamped, f'{ns}/goal', wire.GOAL_QOS) for ns in namespaces]
+    read = [p for p, ns in zip(pubs, namespaces) if not ns.endswith('/unread')]  # the floor's
     deadline = time.monotonic() + 30.0
-    while time.monotonic() < deadline and not all(p.get_subscription_count() for p in pubs):
+    while time.monotonic() < deadline and not all(p.get_subscription_count() for p in read):
         rclpy.spin_once(node, timeout_sec=0.05)
     if announce:
         print('flooding', flush=True)
@@ -175,7 +176,15 @@ def _lines(path: Path | None) -> int:
 
 
 def run_flood_bench(task: str = 'fetch_reach', seconds: float = 60.0, rate: float = 1000.0,
-                    log_dir=None) -> dict:
+                    log_dir=None, policy_flooded: bool = True) -> dict:
+    """
+    Time the policy's answers quiet, then under the flood; return the figures.
+
+    ``policy_flooded=False`` is the contention floor: the flooder sends the same messages,
+    but to ``flood_policy/unread_goal`` (nobody reads it) instead of the policy's goal, so
+    the ratio is what the flooder and the flooded sim cost the policy through the CPUs
+    alone, on this machine.
+    """
     import tempfile
 
     import rclpy
@@ -187,6 +196,7 @@ def run_flood_bench(task: str = 'fetch_reach', seconds: float = 60.0, rate: floa
     env.setdefault('OMP_NUM_THREADS', '1')
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix='dnce_flood_'))
+    namespaces = [POLICY_NS if policy_flooded else f'{POLICY_NS}/unread', SIM_NS]
     with ProcessGroup() as group:
         policy = group.start('policy_node', {'task': task}, namespace=POLICY_NS, env=env,
                              log_dir=log_dir)
@@ -210,7 +220,8 @@ def run_flood_bench(task: str = 'fetch_reach', seconds: float = 60.0, rate: floa
             flooder = subprocess.Popen(
                 [sys.executable, '-c', 'import sys; from dnce_ros.bench.flood import '
                  'flood_goals; print(flood_goals(sys.argv[1], float(sys.argv[2]), '
-                 'float(sys.argv[3]), announce=True))', task, str(rate), str(seconds)],
+                 'float(sys.argv[3]), namespaces=sys.argv[4].split(","), announce=True))',
+                 task, str(rate), str(seconds), ','.join(namespaces)],
                 env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
             flooder.stdout.readline()  # it has imported and discovered: the flood begins
             flooded = probe.measure(group, seconds)
@@ -238,7 +249,8 @@ def run_flood_bench(task: str = 'fetch_reach', seconds: float = 60.0, rate: floa
         'log_lines_during_flood': lines,
         'log_lines_per_s_max': round(max(lines.values()) / seconds, 2),
         'answers_after': answers_after, 'sim_steps_after': sim_steps_after,
-        'task': task, 'seconds': seconds, 'rate': rate, 'logs': str(log_dir),
+        'task': task, 'seconds': seconds, 'rate': rate, 'policy_flooded': policy_flooded,
+        'logs': str(log_dir),
     }
 
 

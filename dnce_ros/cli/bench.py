@@ -37,6 +37,9 @@ def add_parser(sub) -> None:
                    help='ingest: measuring window (default 20); flood: seconds quiet, then '
                    'flooded (default 60)')
     p.add_argument('--rate', type=float, default=1000.0, help='flood: goals per second')
+    p.add_argument('--floor', action='store_true',
+                   help='flood: the contention floor; the same flood, with policy_node\'s goal '
+                   'spared (the ratio the CPUs alone impose)')
     p.add_argument('--messages', type=int, default=10000,
                    help='fuzz: messages per topic and node')
     p.add_argument('--max-len', type=int, default=10**6,
@@ -60,7 +63,8 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     if args.what == 'flood':
         from dnce_ros.bench.flood import print_table, run_flood_bench
-        figures = run_flood_bench(args.task, args.seconds or 60.0, args.rate)
+        figures = run_flood_bench(args.task, args.seconds or 60.0, args.rate,
+                                  policy_flooded=not args.floor)
         print_table(figures)
     elif args.what == 'fuzz':
         from dnce_ros.bench.fuzz import print_table, run_fuzz
