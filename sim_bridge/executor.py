@@ -60,68 +60,6 @@ def spin(node) -> None:
         executor.remove_node(node)
 
 
-def hidden_node(owner, suffix: str):
-    """
-    Create a sibling of ``owner`` with no entities of its own.
-
-    It is ``_<owner>_<suffix>``, in the same namespace with the same global remaps, hidden
-    from ``ros2 node list``, without parameter services or rosout.
-    """
-    name = f'_{owner.get_name()}_{suffix}'
-    return rclpy.create_node(
-        name, namespace=owner.get_namespace(), context=owner.context,
-        cli_args=['--ros-args', '-r', f'__node:={name}'],  # not the owner's __node remap
-        start_parameter_services=False, enable_rosout=False,
-        parameter_overrides=[rclpy.parameter.Parameter('start_type_description_service',
-                                                       value=False)])
-
-
-class ReadyTaker:
-    """
-    A thread that waits on some subscriptions' readers and calls ``take`` under ``lock``.
-
-    Its own rcl wait set holds only those readers: no executor, so no wait-set rebuild from
-    every entity of a node per sample. The readers' node must be added to no executor; their
-    samples are taken only by ``take`` (``AnyQosSubscription.take_pending``), always under
-    ``lock``, so another thread holding the lock may take them first (policy_node's control
-    path takes the goals in hand before each answer) and nothing is taken twice or raced.
-    """
-
-    def __init__(self, context, subscriptions, take, lock, name: str):
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-        self._rclpy, self._context = _rclpy, context
-        self._subscriptions, self._take, self._lock = list(subscriptions), take, lock
-        with context.handle:
-            self._wake = _rclpy.GuardCondition(context.handle)
-        self._stop = False
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        rclpy_ = self._rclpy
-        wait_set = rclpy_.WaitSet(len(self._subscriptions), 1, 0, 0, 0, 0, self._context.handle)
-        while not self._stop:
-            wait_set.clear_entities()
-            for sub in self._subscriptions:
-                wait_set.add_subscription(sub.handle)
-            wait_set.add_guard_condition(self._wake)
-            try:
-                wait_set.wait(1_000_000_000)
-            except Exception:  # noqa: BLE001 - the context went down under it: stop
-                return
-            if self._stop:
-                return
-            if wait_set.get_ready_entities('subscription'):
-                with self._lock:
-                    if not self._stop:
-                        self._take()
-
-    def close(self) -> None:
-        self._stop = True
-        self._wake.trigger_guard_condition()
-        self._thread.join(timeout=5.0)
-
-
 class ControlPath:
     """
     A hidden node with nothing but the control path on it, spun by its own executor thread.
@@ -140,8 +78,13 @@ class ControlPath:
     def __init__(self, owner):
         # Long enough for a traceback; one kind of failure at most once a second.
         self._report = ProblemLog(owner.get_logger().error, max_chars=8000)
-        self.node = hidden_node(owner, 'control')
-        name = self.node.get_name()
+        name = f'_{owner.get_name()}_control'
+        self.node = rclpy.create_node(
+            name, namespace=owner.get_namespace(), context=owner.context,
+            cli_args=['--ros-args', '-r', f'__node:={name}'],  # not the owner's __node remap
+            start_parameter_services=False, enable_rosout=False,
+            parameter_overrides=[rclpy.parameter.Parameter('start_type_description_service',
+                                                           value=False)])
         self.executor = rclpy.executors.SingleThreadedExecutor(context=owner.context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, name=name, daemon=True)

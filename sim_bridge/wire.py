@@ -211,28 +211,6 @@ class AnyQosSubscription:
                 return
         self.callback(msg)
 
-    def take_pending(self, limit: int = 64) -> int:
-        """
-        Deliver what waits in both readers, in order of arrival; return how many were taken.
-
-        For readers on a node that no executor spins (an ``executor.hidden_node`` added to no
-        executor): their samples then cost nothing until taken, and a burst is taken in
-        one call instead of one executor wake-up (wait-set rebuild) per sample per reader.
-        ``limit`` bounds one call's work; the rest waits for the next call.
-        """
-        samples = []
-        for reader, sub in enumerate(self.subscriptions):
-            with sub.handle:
-                while len(samples) < limit:
-                    taken = sub.handle.take_message(sub.msg_type, True)
-                    if taken is None:
-                        break
-                    samples.append((taken[1]['received_timestamp'], reader, taken[0]))
-        samples.sort(key=lambda sample: sample[0])  # the two readers' samples interleaved
-        for _, reader, msg in samples:
-            self._on(msg, reader)
-        return len(samples)
-
     def destroy(self, node) -> None:
         for sub in self.subscriptions:
             node.destroy_subscription(sub)

@@ -47,8 +47,7 @@ from std_msgs.msg import Bool, Float64, String
 from std_srvs.srv import Trigger
 
 from sim_bridge import health, wire
-from sim_bridge.executor import (ControlPath, ReadyTaker, flush, hidden_node,
-                                 init_for_clean_stop, spin)
+from sim_bridge.executor import ControlPath, flush, init_for_clean_stop, spin
 from sim_bridge.parameters import describe
 from sim_bridge.problem_log import ProblemLog
 from sim_bridge.tasks import get_spec
@@ -58,7 +57,6 @@ from dnce_ros.control.controller import PolicyController
 from dnce_ros.control.policy import StampPairer, default_checkpoint, load_actor
 from dnce_ros.nodes import reach_forecast
 from training.checkpoint import CheckpointError
-
 
 OBSERVATION_SOURCES = ('observation', 'standard_topics')
 
@@ -205,18 +203,13 @@ class PolicyNode(LifecycleNode):
         if self.training:
             sub(Bool, 'collect', self.guarded(lambda m: self.action_pub.set_open(m.data)),
                 wire.UPDATE_QOS)
-        # Goals are taken only under the lock: by their own thread as they come (a wait set
-        # of the two readers alone, no executor), and by the control path just before each
-        # answer. So the sim's episode goal, published just before that episode's first
-        # observation, is in hand for it whichever thread wakes first, and a goal flood costs
-        # the control path's executor no wake-ups (with the goals in its wait set, 1000
-        # goals/s took a third of that thread: docs/RESULTS.md, "Goal flood").
-        self.goal_node = hidden_node(self, 'goals')
-        self.goal_sub = wire.AnyQosSubscription(self.goal_node, PoseStamped, 'goal',
-                                                self.on_goal)
-        self._goals_started = []  # reported once the observation in hand is answered
-        self.goal_taker = ReadyTaker(self.context, self.goal_sub.subscriptions,
-                                     self.take_goals, self.lock, 'goals')
+        # Goals are taken on the control path's thread, and subscribed before the states:
+        # the sim publishes an episode's goal just before its first observation, and one
+        # executor takes the ready subscriptions in creation order, so that observation is
+        # answered for its own goal, not the previous one (a separate goal thread lost this
+        # race in 4 of 191 episodes). These die with the control node.
+        self.goal_sub = wire.AnyQosSubscription(control, PoseStamped, 'goal',
+                                                self.guarded(self.on_goal))
         self._entities.append(wire.AnyQosSubscription(self, Bool, 'stop',
                                                       self.guarded(self.on_stop)))
         self.pairer = None
@@ -274,11 +267,6 @@ class PolicyNode(LifecycleNode):
                 kind, handle = entity
                 getattr(self, f'destroy_{kind}')(handle)
         self._entities = []
-        if getattr(self, 'goal_node', None) is not None:
-            self.goal_taker.close()  # the caller holds no lock: it may be taking
-            self.goal_sub.destroy(self.goal_node)
-            self.goal_node.destroy_node()
-            self.goal_node = None
         if getattr(self, 'updates', None) is not None:
             self.updates.close()
         self.updates = None
@@ -382,22 +370,10 @@ class PolicyNode(LifecycleNode):
         if started is not None:
             self.goal_started(started, msg.header.stamp)
 
-    def take_goals(self) -> None:
-        """Take the goals waiting in the readers (under the lock), then report them."""
-        if self.controller is not None:
-            self.goal_sub.take_pending()
-            self.report_goals()
-
     def goal_started(self, started, stamp) -> None:
+        self.publish_outcome(started.replaced)
         self.forecast.new_goal(started.position, stamp)
-        self._goals_started.append(started)
-
-    def report_goals(self) -> None:
-        """Publish the outcome of each goal replaced, and log each new one (after the answer)."""
-        started, self._goals_started = self._goals_started, []
-        for goal in started:
-            self.publish_outcome(goal.replaced)
-            self.report_goal(f'new goal {goal.position.round(3).tolist()}')
+        self.report_goal(f'new goal {started.position.round(3).tolist()}')
 
     def on_stop(self, msg: Bool) -> None:
         if bool(msg.data) == self.controller.stopped:
@@ -449,20 +425,13 @@ class PolicyNode(LifecycleNode):
 
     def act(self, state, stamp, actor_input=None, started: float | None = None) -> None:
         """Answer one state (stamped ``stamp``); ``started`` times the answer."""
-        self.goal_sub.take_pending()  # the goal this observation is to be answered for
-        outcome = self._answer(state, stamp, actor_input, started)
-        self.report_goals()  # the goals taken, after the answer: a burst must not delay it
-        self.publish_outcome(outcome)
-
-    def _answer(self, state, stamp, actor_input, started):
-        """Publish the command for ``state``; return the goal outcome it brought, if any."""
         c = self.controller
         c.observations.tick()
         if not self.active:
-            return None
+            return
         key = wire.stamp_key(stamp)
         if self.action_pub.resend(key):
-            return None  # a re-sent observation: the answer already given, not a new sample
+            return  # a re-sent observation: the answer already given, not a new sample
         self.updates.swap(c.policy)  # between two steps, never during one
         self.forecast.observe(state)
         command = c.command(state, key, actor_input,
@@ -470,13 +439,13 @@ class PolicyNode(LifecycleNode):
         if command is None:
             self.get_logger().info('observation received but no goal yet',
                                    throttle_duration_sec=5.0)
-            return None
+            return
         if command.started is not None:  # a goal that waited for this observation's time
             self.goal_started(command.started, stamp)
         self.publish_command(command, stamp)
         c.actions.tick(None if started is None else time.perf_counter() - started)
         self.forecast.after_action(state, command.action, stamp)
-        return command.outcome
+        self.publish_outcome(command.outcome)
 
     def on_observation(self, msg: JointState) -> None:
         started = time.perf_counter()
