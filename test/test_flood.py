@@ -118,3 +118,14 @@ def test_observations_are_still_answered_and_both_nodes_work_through_a_goal_floo
     # Bounded log: a handful of kinds, each at most once a second (not one line per goal).
     for name, lines in f['log_lines_during_flood'].items():
         assert lines <= 12 * (seconds + 2), (name, lines, f['logs'])
+
+
+@pytest.mark.dds
+def test_the_floor_floods_the_sim_but_no_goal_reaches_the_policy(tmp_path):
+    f = run_flood_bench(seconds=3.0, rate=500.0, log_dir=tmp_path, policy_flooded=False)
+    assert not f['policy_flooded'] and f['goals_sent'] > 500
+    lines = f['log_lines_during_flood']
+    policy = next(v for k, v in lines.items() if k.startswith('policy_node'))
+    sim = next(v for k, v in lines.items() if k.startswith('sim_bridge'))
+    assert policy == 0 and sim > 0, (lines, f['logs'])  # the sim logs the invalid goals
+    assert f['answers_flooded'] > 0 and f['answers_after'] == 20
