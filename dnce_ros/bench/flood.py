@@ -26,6 +26,7 @@ from dnce_ros.orchestration.logs import read_log
 from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
 
 POLICY_NS, SIM_NS = '/flood_policy', '/flood_sim'
+UNREAD_NS = f'{POLICY_NS}/unread'  # the floor's target: a goal topic nobody reads
 
 
 def flood_goals(task: str, rate: float, seconds: float, seed: int = 0,
@@ -42,7 +43,7 @@ def flood_goals(task: str, rate: float, seconds: float, seed: int = 0,
     rclpy.init()
     node = rclpy.create_node('goal_flooder')
     pubs = [node.create_publisher(PoseStamped, f'{ns}/goal', wire.GOAL_QOS) for ns in namespaces]
-    read = [p for p, ns in zip(pubs, namespaces) if not ns.endswith('/unread')]  # the floor's
+    read = [p for p, ns in zip(pubs, namespaces) if ns != UNREAD_NS]
     deadline = time.monotonic() + 30.0
     while time.monotonic() < deadline and not all(p.get_subscription_count() for p in read):
         rclpy.spin_once(node, timeout_sec=0.05)
@@ -181,7 +182,7 @@ def run_flood_bench(task: str = 'fetch_reach', seconds: float = 60.0, rate: floa
     Time the policy's answers quiet, then under the flood; return the figures.
 
     ``policy_flooded=False`` is the contention floor: the flooder sends the same messages,
-    but to ``flood_policy/unread_goal`` (nobody reads it) instead of the policy's goal, so
+    but to ``UNREAD_NS``'s goal (nobody reads it) instead of the policy's goal, so
     the ratio is what the flooder and the flooded sim cost the policy through the CPUs
     alone, on this machine.
     """
@@ -196,7 +197,7 @@ def run_flood_bench(task: str = 'fetch_reach', seconds: float = 60.0, rate: floa
     env.setdefault('OMP_NUM_THREADS', '1')
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix='dnce_flood_'))
-    namespaces = [POLICY_NS if policy_flooded else f'{POLICY_NS}/unread', SIM_NS]
+    namespaces = [POLICY_NS if policy_flooded else UNREAD_NS, SIM_NS]
     with ProcessGroup() as group:
         policy = group.start('policy_node', {'task': task}, namespace=POLICY_NS, env=env,
                              log_dir=log_dir)
