@@ -2,9 +2,12 @@
 The task registry: every fact about a task lives here, and nowhere else.
 
 A task is a gymnasium env whose observation is ``[state, goal]``; the goal half has the state's
-shape, as in the official contrastive RL code, so a future state relabelled into a goal (the
-``relabel_indices`` of the state copied into ``goal_template``) looks exactly like a commanded
-goal. ``TaskSpec`` is importable without MuJoCo, so ROS nodes can validate messages without
+shape, as in the official contrastive RL code. A relabelled goal is a future state (its
+``relabel_indices`` copied into ``goal_template``; for the manipulation tasks the whole state,
+as the official code's ``obs_to_goal_2d(future_obs, 0, -1)``), and a commanded goal writes the
+target into the position slots of the template. The goal point (the block, the puck, the
+gripper) sits at the same index in both, so the success rule reads either alike.
+``TaskSpec`` is importable without MuJoCo, so ROS nodes can validate messages without
 building a simulator: the simulators live in one module per family (``fetch``, ``sawyer``,
 ``images``, ``maze``, ``toy``) and are imported only when ``make`` builds one.
 """
@@ -33,10 +36,11 @@ class TaskSpec:
     action_labels: tuple[str, ...]
     # Goal half of the observation before a position is written into it.
     goal_template: tuple[float, ...]
-    # Start indices in the goal half where a commanded xyz position is written.
+    # Start indices in the goal half where a commanded xyz position is written; the last one
+    # is the goal point's, which is also where it sits in the state.
     goal_position_slots: tuple[int, ...]
-    # Goal components a relabelled (future-state) goal takes from the state; the rest come
-    # from the template.
+    # Goal components a relabelled (future-state) goal copies from the same indices of the
+    # state; the rest come from the template.
     relabel_indices: tuple[int, ...]
     # Box of commandable goal positions (world frame, metres).
     goal_low: tuple[float, float, float]
@@ -47,11 +51,9 @@ class TaskSpec:
     episode_steps: int
     control_dt: float
     paper_figure: str = ''
-    # State component that fills each relabel index (default: the same index). Lets a goal
-    # slot hold the object's position although the state has the gripper there.
-    relabel_sources: tuple[int, ...] = ()
-    # Added to the goal half wherever a position is written or relabelled (sawyer_bin
-    # commands the hand 3 cm above the block); zero elsewhere. Empty means no offset.
+    # Added to the goal half where a commanded position is written (sawyer_bin commands the
+    # hand 3 cm above the block); zero at the goal point's slot. A relabelled goal is the
+    # future state as it was. Empty means no offset.
     goal_offset: tuple[float, ...] = ()
     # How many coordinates of a commanded position the task uses (2 for planar tasks).
     position_dims: int = 3
@@ -73,10 +75,16 @@ class TaskSpec:
         if len(self.goal_template) != n:
             raise ValueError(f'{self.name}: goal_template has {len(self.goal_template)} '
                              f'entries for a {n}-d state')
-        if self.relabel_sources and len(self.relabel_sources) != len(self.relabel_indices):
-            raise ValueError(f'{self.name}: relabel_sources and relabel_indices differ in length')
         if self.goal_offset and len(self.goal_offset) != n:
             raise ValueError(f'{self.name}: goal_offset must have one entry per state component')
+        if self.goal_position_slots:
+            point = range(self.goal_point_slot, self.goal_point_slot + self.position_dims)
+            # goal_point_of reads commanded and relabelled goals at this slot alike.
+            if not set(point) <= set(self.relabel_indices):
+                raise ValueError(f'{self.name}: the goal point slot {list(point)} must be '
+                                 f'relabelled from the state')
+            if self.goal_offset and any(self.goal_offset[i] for i in point):
+                raise ValueError(f'{self.name}: goal_offset must be zero at the goal point slot')
         if self.goal_nodes and len(self.goal_nodes) != n:
             raise ValueError(f'{self.name}: one goal node per (one-hot) state component')
 
@@ -94,6 +102,11 @@ class TaskSpec:
             h, w, c = self.image_shape
             return (h, w, 2 * c)
         return (2 * len(self.state_labels),)
+
+    @property
+    def goal_point_slot(self) -> int:
+        """Index where the goal point's position starts, in the state and in the goal half."""
+        return self.goal_position_slots[-1]
 
     @property
     def state_dim(self) -> int:
@@ -144,19 +157,18 @@ class TaskSpec:
         goal = np.broadcast_to(np.asarray(self.goal_template, dtype=state.dtype),
                                state.shape).copy()
         idx = list(self.relabel_indices)
-        goal[..., idx] = state[..., list(self.relabel_sources or self.relabel_indices)]
-        if self.goal_offset:
-            goal[..., idx] += self._offset(state.dtype)[idx]
+        goal[..., idx] = state[..., idx]
         return goal
 
     def goal_point_of(self, goal: np.ndarray) -> np.ndarray:
         """
         World position (..., position_dims) that goal halves (..., state_dim) command.
 
-        The inverse of ``goal_from_position``: the last position slot, less the goal offset;
-        for discrete tasks the node of the one-hot goal. Applied to ``goal_from_state(s)`` it
-        is the goal point's position in state s, so ``goal_reached`` compares goal halves
-        exactly as ``GoalTask.is_success`` compares the goal point with the commanded goal.
+        The inverse of ``goal_from_position``: the goal point's slot (where the offset is
+        zero); for discrete tasks the node of the one-hot goal. Applied to
+        ``goal_from_state(s)`` it is the goal point's position in state s, so
+        ``goal_reached`` compares goal halves exactly as ``GoalTask.is_success`` compares the
+        goal point with the commanded goal.
         """
         if self.is_image:
             raise ValueError(f'{self.name}: an image goal holds no position; use the success '
@@ -165,11 +177,8 @@ class TaskSpec:
         n = self.position_dims
         if self.goal_nodes:
             return np.asarray(self.goal_nodes, dtype=np.float64)[:, :n][np.argmax(goal, -1)]
-        start = self.goal_position_slots[-1]
-        point = goal[..., start:start + n]
-        if self.goal_offset:
-            point = point - self._offset(goal.dtype)[start:start + n]
-        return point
+        start = self.goal_point_slot
+        return goal[..., start:start + n]
 
     def goal_reached(self, achieved_goal: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """
@@ -178,7 +187,11 @@ class TaskSpec:
         ``achieved_goal`` is ``goal_from_state(s)``, ``goal`` a commanded or relabelled goal
         half; True where their goal points lie closer than ``success_threshold``.
         """
-        gap = self.goal_point_of(achieved_goal) - self.goal_point_of(goal)
+        return self.points_reached(self.goal_point_of(achieved_goal), self.goal_point_of(goal))
+
+    def points_reached(self, achieved_point: np.ndarray, goal_point: np.ndarray) -> np.ndarray:
+        """Apply the success rule to goal point positions (..., position_dims), vectorised."""
+        gap = np.asarray(achieved_point) - np.asarray(goal_point)
         return np.linalg.norm(gap, axis=-1) < self.success_threshold
 
     def nearest_node(self, position) -> int:
@@ -246,6 +259,9 @@ def _fetch_reach_spec() -> TaskSpec:
         action_labels=('dx', 'dy', 'dz', 'gripper'),
         goal_template=(0.0,) * 10,
         goal_position_slots=(0,),
+        # The official code relabels all 10 components; here the gripper position alone, so
+        # a relabelled goal has the commanded goal's zero velocities and fingers. The shipped
+        # checkpoint and its calibration map were trained so, and reach 100 / 100 goals.
         relabel_indices=(0, 1, 2),
         goal_low=tuple(h - reach for h in home),
         goal_high=tuple(h + reach for h in home),
@@ -273,11 +289,11 @@ def _fetch_push_spec() -> TaskSpec:
         # The gripper action is accepted but ignored: FetchPush blocks the fingers.
         action_labels=('dx', 'dy', 'dz', 'gripper'),
         goal_template=(0.0,) * 25,
-        # Official contrastive RL layout: the target in both the gripper and block slots, so a
-        # relabelled goal takes the future block position for both.
+        # Official contrastive RL layout: a commanded goal puts the target in both the gripper
+        # and the block slots, a relabelled goal is the whole future state (gripper, block,
+        # velocities), so the critic also learns where the gripper goes.
         goal_position_slots=(0, 3),
-        relabel_indices=(0, 1, 2, 3, 4, 5),
-        relabel_sources=(3, 4, 5, 3, 4, 5),
+        relabel_indices=tuple(range(25)),
         goal_low=low,
         goal_high=high,
         goal_point='object0',
@@ -297,8 +313,7 @@ def _sawyer_push_spec() -> TaskSpec:
         action_labels=('dx', 'dy', 'dz', 'gripper'),
         goal_template=(0.0,) * 6 + (0.5,),
         goal_position_slots=(0, 3),
-        relabel_indices=(0, 1, 2, 3, 4, 5),
-        relabel_sources=(3, 4, 5, 3, 4, 5),
+        relabel_indices=tuple(range(7)),
         goal_low=(-0.1, 0.5, 0.0),
         goal_high=(0.1, 0.9, 0.04),
         goal_point='obj',
@@ -319,8 +334,7 @@ def _sawyer_bin_spec() -> TaskSpec:
         action_labels=('dx', 'dy', 'dz', 'gripper'),
         goal_template=(0.0, 0.0, 0.0, 0.4, 0.0, 0.0, 0.0),
         goal_position_slots=(0, 4),
-        relabel_indices=(0, 1, 2, 4, 5, 6),
-        relabel_sources=(4, 5, 6, 4, 5, 6),
+        relabel_indices=tuple(range(7)),
         goal_offset=(0.0, 0.0, 0.03, 0.0, 0.0, 0.0, 0.0),
         goal_low=(-0.21, 0.65, 0.03),
         goal_high=(0.17, 0.75, 0.12),
@@ -337,8 +351,7 @@ def _image_spec(vector: TaskSpec) -> TaskSpec:
     # relabelled goal is the whole future image.
     return dataclasses.replace(
         vector, name=vector.name + '_image', image_shape=(64, 64, 3), vector_task=vector.name,
-        goal_template=(), goal_position_slots=(), relabel_indices=(), relabel_sources=(),
-        goal_offset=())
+        goal_template=(), goal_position_slots=(), relabel_indices=(), goal_offset=())
 
 
 def _maze_spec() -> TaskSpec:

@@ -62,6 +62,15 @@ def test_another_layout_is_refused_naming_the_field_that_differs(tmp_path):
     with pytest.raises(checkpoint.CheckpointError,
                        match='another fetch_reach layout: state_labels differ.*dnce train'):
         load_actor(tmp_path / 'b.safetensors', SPEC)
+    # Goals relabelled otherwise (the push tasks before 2026-12-15): the critic's meaning.
+    layout = checkpoint.layout_of(SPEC)
+    layout['relabel_indices'] = [0, 1]
+    layout['hash'] = 'other'
+    _rewrite(tmp_path / 'a.safetensors', tmp_path / 'c.safetensors', layout=layout)
+    with pytest.raises(checkpoint.CheckpointError,
+                       match=r'relabel_indices differ \(checkpoint \[\[0, 1\]\], task '
+                             r'\[\[0, 1, 2\]\]\); its critic learned goals relabelled'):
+        load_actor(tmp_path / 'c.safetensors', SPEC)
 
 
 def test_another_task_is_refused_by_name_with_the_command_that_trains_one(tmp_path):

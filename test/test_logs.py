@@ -20,7 +20,8 @@ from dnce_ros.cli.main import build_parser
 from dnce_ros.cli.common import log_bounds
 from dnce_ros.orchestration.logs import (LOG_BACKUPS, LOG_MAX_BYTES, OutputPump, RollingLog,
                                          log_files, read_log)
-from dnce_ros.orchestration.processes import ProcessGroup, ros_environment, wait_until
+from dnce_ros.orchestration.processes import (NodeProcess, ProcessGroup, ros_environment,
+                                              wait_until)
 from sim_bridge import wire
 
 
@@ -93,6 +94,25 @@ def test_a_child_writing_far_past_the_bound_never_blocks_and_its_log_stays_bound
     assert kept[-1] == 'line 99999 of the child'
     first = int(kept[0].split()[1])  # consecutive from the oldest line kept to the newest
     assert kept == [f'line {i} of the child' for i in range(first, 100000)]
+
+
+def test_the_tail_of_a_log_rolling_under_the_reader_is_read_whole(tmp_path):
+    """``log_tail`` (the lines quoted when a child dies) while the pump rolls every few lines."""
+    child = NodeProcess.__new__(NodeProcess)  # its log plumbing, around a plain child
+    child.log_path = tmp_path / 'child.log'
+    child.log = RollingLog(child.log_path, max_bytes=400, backups=2)
+    child.proc = subprocess.Popen([sys.executable, '-c', 'for i in range(50000): '
+                                   'print(f"line {i} of the child", flush=i % 50 == 0)'],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    child._pump = OutputPump(child.proc.stdout, child.log)
+    tails = 0
+    while child.alive():
+        tail = child.log_tail(3).splitlines()
+        assert all(line.startswith('line ') for line in tail), tail
+        tails += 1
+    child._pump.join(30)
+    assert child.log.rolls > 100 and tails > 10
+    assert child.log_tail(1) == 'line 49999 of the child'
 
 
 def test_the_log_bounds_are_options_of_demo_and_learn():

@@ -119,6 +119,16 @@ def test_achieved_position_reads_the_goal_point_of_each_family():
     np.testing.assert_array_equal(achieved_position(push, state), [3, 4, 5])  # the block
     toy = get_spec('toy_trap')
     np.testing.assert_array_equal(achieved_position(toy, np.eye(4)[2]), toy.goal_nodes[2])
+    # An image task's outcomes are judged on its state task's vector (sim_bridge's
+    # observation), the block for fetch_push_image; a goal far away is not reached at once.
+    image = get_spec('fetch_push_image')
+    np.testing.assert_array_equal(achieved_position(image, state), [3, 4, 5])
+    tracker = GoalTracker(image, timeout_steps=5)
+    tracker.new_goal([3.0, 4.0, 6.0])
+    assert tracker.observe(state, 1) is None and tracker.distance == pytest.approx(1.0)
+    near = state.copy()
+    near[5] = 5.96
+    assert tracker.observe(near, 2).outcome == 'reached'
 
 
 def test_twist_is_the_action_in_metres_per_second_clamped_to_speed_and_box():

@@ -10,15 +10,19 @@ from sim_bridge import tasks
 from training.sb3_her import HerGoalEnv, train_sac_her
 
 
-def test_the_goal_env_relabels_as_the_replay_does():
-    env = HerGoalEnv('fetch_push')
+@pytest.mark.parametrize('task, point', [('fetch_push', slice(3, 6)),
+                                         ('sawyer_bin', slice(4, 7)),
+                                         ('maze2d_stochastic', slice(0, 2))])
+def test_the_goal_env_is_the_native_fetch_goal_env(task, point):
+    # As gymnasium-robotics' FetchPush: achieved = the block's position, desired = the target.
+    env = HerGoalEnv(task)
     obs, _ = env.task.reset(seed=0)
     d = env.as_dict(obs)
-    spec = tasks.get_spec('fetch_push')
+    spec = tasks.get_spec(task)
     assert np.array_equal(d['observation'], obs[:spec.state_dim])
-    # The block's position fills both goal slots, as in spec.goal_from_state.
-    assert np.allclose(d['achieved_goal'], np.r_[obs[3:6], obs[3:6]])
-    assert np.allclose(d['desired_goal'][3:], env.task.goal_position)
+    assert np.array_equal(d['achieved_goal'], obs[point])
+    assert np.allclose(d['desired_goal'], env.task.goal_position[:spec.position_dims])
+    assert env.observation_space['desired_goal'].shape == (spec.position_dims,)
 
 
 def test_the_reward_is_the_success_rule_by_hand():

@@ -1,4 +1,5 @@
 """Every task of the registry: gymnasium contract, goals, success, and the paper's toy facts."""
+import dataclasses
 import os
 import subprocess
 import sys
@@ -155,21 +156,55 @@ def test_success_when_goal_point_is_at_goal(name):
 
 
 @pytest.mark.parametrize('name', VECTOR_TASKS)
-def test_relabelled_state_looks_like_commanded_goal(name):
+def test_a_relabelled_goal_is_the_future_state_and_reads_like_a_commanded_one(name):
     env, spec = env_for(name), tasks.get_spec(name)
     obs, _ = env.reset(seed=4)
     # The goal half of an observation is the spec's goal for the commanded position.
     np.testing.assert_allclose(obs[spec.state_dim:], spec.goal_from_position(env.goal_position))
-    # A state whose goal point sits at p relabels into the goal commanded for p.
-    env.place_goal_point(env.goal_position)
+    for action in actions_for(env, 3, 4):
+        obs, *_ = env.step(action)
     state = env.state_vector()
+    relabelled = spec.goal_from_state(state)
+    # The relabelled components are the state's own, the rest the template's.
+    idx = list(spec.relabel_indices)
+    np.testing.assert_array_equal(relabelled[idx], state[idx])
+    rest = np.setdiff1d(np.arange(spec.state_dim), idx)
+    np.testing.assert_array_equal(relabelled[rest], np.asarray(spec.goal_template)[rest])
+    # Read back, it commands where the goal point is, as the commanded goal for that point does.
+    point = env.goal_point_position()[:spec.position_dims]
+    np.testing.assert_allclose(spec.goal_point_of(relabelled), point, atol=1e-12)
     commanded = spec.goal_from_position(env.goal_point_position())
-    np.testing.assert_allclose(spec.goal_from_state(state), commanded, atol=1e-12)
+    np.testing.assert_allclose(spec.goal_point_of(commanded), point, atol=1e-12)
+    assert spec.goal_reached(relabelled, commanded)
     # Batched float32 states, as the replay stores them.
     batch = np.stack([state, state]).astype(np.float32)
-    relabelled = spec.goal_from_state(batch)
-    assert relabelled.shape == batch.shape and relabelled.dtype == np.float32
-    np.testing.assert_allclose(relabelled[1], commanded, atol=1e-6)
+    out = spec.goal_from_state(batch)
+    assert out.shape == batch.shape and out.dtype == np.float32
+    np.testing.assert_allclose(out[1], relabelled, atol=1e-6)
+
+
+@pytest.mark.parametrize('name', ['fetch_push', 'sawyer_push', 'sawyer_bin'])
+def test_manipulation_goals_relabel_the_whole_future_state(name):
+    # The official code's obs_to_goal_2d(future_obs, 0, -1): gripper, object, velocities.
+    env, spec = env_for(name), tasks.get_spec(name)
+    env.reset(seed=7)
+    for action in actions_for(env, 5, 7):
+        env.step(action)
+    state = env.state_vector()
+    np.testing.assert_array_equal(spec.goal_from_state(state), state)
+    # The commanded goal differs from a future state only where the template is written:
+    # the gripper commanded to the target (sawyer_bin: 3 cm above it).
+    offset = np.asarray(spec.goal_offset[:3]) if spec.goal_offset else 0.0
+    np.testing.assert_allclose(spec.goal_from_position(env.goal_position)[:3],
+                               env.goal_position + offset)
+
+
+def test_a_spec_whose_goal_point_cannot_be_read_back_is_refused():
+    spec = tasks.get_spec('sawyer_bin')
+    with pytest.raises(ValueError, match='goal_offset must be zero at the goal point'):
+        dataclasses.replace(spec, goal_offset=(0.0,) * 6 + (0.03,))
+    with pytest.raises(ValueError, match='must be relabelled from the state'):
+        dataclasses.replace(tasks.get_spec('fetch_push'), relabel_indices=(0, 1, 2))
 
 
 @pytest.mark.parametrize('name', VECTOR_TASKS)

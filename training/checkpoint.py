@@ -97,11 +97,14 @@ def check_compatible(path, metadata: dict, spec) -> None:
     current = layout_of(spec)
     if saved.get('hash') != current['hash']:
         differing = [k for k in current if k != 'hash' and saved.get(k) != current[k]]
+        why = ('its critic learned goals relabelled from other state components, so its '
+               'values mean something else here' if differing == ['relabel_indices'] else
+               'a checkpoint reads observations in the order it was trained with')
         raise CheckpointError(
             f'checkpoint {path} was trained with another {spec.name} layout: '
             f'{", ".join(differing) or "hash"} differ (checkpoint '
             f'{[saved.get(k) for k in differing]}, task {[current[k] for k in differing]}); '
-            f'a checkpoint reads observations in the order it was trained with, so {retrain}')
+            f'{why}, so {retrain}')
 
 
 def _optimizer_tensors(name: str, optimizer: torch.optim.Optimizer) -> dict[str, torch.Tensor]:

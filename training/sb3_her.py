@@ -2,11 +2,11 @@
 What a user would pick instead: Stable-Baselines3 SAC + HER on the same tasks and success rule.
 
 ``HerGoalEnv`` presents a registry task as the goal-env dict that SB3's ``HerReplayBuffer``
-needs: ``observation`` = the state, ``desired_goal`` = the relabelled components of the goal
-half (``spec.relabel_indices``), ``achieved_goal`` = the same components of
-``spec.goal_from_state(state)``, exactly the relabelling DNCE's replay uses. The sparse
-reward is 0 where ``spec.goal_reached`` holds, else -1 (the Fetch convention), so SB3 learns
-from the same success rule that ``dnce eval`` measures.
+needs, as gymnasium-robotics' own Fetch envs do: ``observation`` = the state,
+``achieved_goal`` = the goal point's position in it (the gripper, the block, the puck),
+``desired_goal`` = the commanded position (``spec.goal_point_of`` the goal half). The sparse
+reward is 0 where ``spec.points_reached`` holds, else -1 (the Fetch convention), so SB3
+learns from the same success rule that ``dnce eval`` measures.
 
 Evaluation is ``training.evaluation.evaluate`` on the registry env with the policy mode and
 the seeds of ``dnce train`` (10 000 019 + seed), so the two progress.csv files compare row
@@ -50,9 +50,10 @@ class HerGoalEnv(gym.Env):
         if spec.is_image or spec.discrete_actions:
             raise ValueError(f'{task}: SAC + HER needs a state task with continuous actions')
         self.task = tasks.make(task)
-        self.idx = list(spec.relabel_indices)
+        if not spec.goal_position_slots:
+            raise ValueError(f'{task}: SAC + HER needs a task whose goal is a position')
         low = np.full(spec.state_dim, -np.inf)
-        goal_box = gym.spaces.Box(-np.inf, np.inf, (len(self.idx),), np.float64)
+        goal_box = gym.spaces.Box(-np.inf, np.inf, (spec.position_dims,), np.float64)
         self.observation_space = gym.spaces.Dict({
             'observation': gym.spaces.Box(low, -low, dtype=np.float64),
             'achieved_goal': goal_box, 'desired_goal': goal_box})
@@ -63,21 +64,12 @@ class HerGoalEnv(gym.Env):
         flat = np.asarray(flat, dtype=np.float64)
         state, goal = flat[..., :self.spec_.state_dim], flat[..., self.spec_.state_dim:]
         return {'observation': state,
-                'achieved_goal': self.spec_.goal_from_state(state)[..., self.idx],
-                'desired_goal': goal[..., self.idx]}
-
-    def goal_half(self, components) -> np.ndarray:
-        """Rebuild full goal halves from their relabelled components (any batch shape)."""
-        components = np.asarray(components, dtype=np.float64)
-        goal = np.broadcast_to(np.asarray(self.spec_.goal_template, dtype=np.float64),
-                               components.shape[:-1] + (self.spec_.state_dim,)).copy()
-        goal[..., self.idx] = components
-        return goal
+                'achieved_goal': self.spec_.goal_point_of(self.spec_.goal_from_state(state)),
+                'desired_goal': self.spec_.goal_point_of(goal)}
 
     def compute_reward(self, achieved_goal, desired_goal, info):
         # The registry's rule itself, so SB3 and `dnce eval` cannot disagree on success.
-        reached = self.spec_.goal_reached(self.goal_half(achieved_goal),
-                                          self.goal_half(desired_goal))
+        reached = self.spec_.points_reached(np.asarray(achieved_goal), np.asarray(desired_goal))
         return reached.astype(np.float32) - 1.0
 
     def reset(self, *, seed=None, options=None):

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from sim_bridge.tasks import TaskSpec
+from sim_bridge.tasks import SPECS, TaskSpec
 
 # Metres (cells for the maze) that an action of 1 moves the end effector in one control step:
 # Fetch's pos_ctrl is action * 0.05 (gymnasium-robotics fetch), Sawyer's mocap moves
@@ -35,24 +35,32 @@ def position_scale(spec: TaskSpec) -> float | None:
     return POSITION_SCALE.get((spec.vector_task or spec.name).split('_')[0])
 
 
+def state_vector_spec(spec: TaskSpec) -> TaskSpec:
+    """Return the spec whose layout a task's state vector has (an image task's state task)."""
+    return SPECS[spec.vector_task] if spec.is_image else spec
+
+
 def achieved_position(spec: TaskSpec, state: np.ndarray) -> np.ndarray:
     """Return the position of the task's goal point in a state vector (world frame)."""
+    spec = state_vector_spec(spec)
     state = np.asarray(state, dtype=np.float64)
     if spec.goal_nodes:
         return np.asarray(spec.goal_nodes[int(np.argmax(state))], dtype=np.float64)
-    source = list(spec.relabel_sources or spec.relabel_indices)[:spec.position_dims]
     out = np.zeros(3)
-    out[:len(source)] = state[source]
+    start, n = spec.goal_point_slot, spec.position_dims
+    out[:n] = state[start:start + n]
     return out
 
 
 def goal_distance(spec: TaskSpec, state: np.ndarray, goal_position) -> float:
     """Return the distance of the goal point from the goal (the task's success measure)."""
+    spec = state_vector_spec(spec)
     n = spec.position_dims
     if spec.goal_nodes:
         achieved = achieved_position(spec, state)
     else:  # on the control path: plain floats cost a fraction of small numpy operations
-        achieved = [state[i] for i in list(spec.relabel_sources or spec.relabel_indices)[:n]]
+        start = spec.goal_point_slot
+        achieved = [state[i] for i in range(start, start + n)]
     return math.sqrt(sum((float(a) - float(g)) ** 2
                          for a, g in zip(achieved[:n], list(goal_position)[:n])))
 
@@ -179,8 +187,7 @@ def approaches_directly(spec: TaskSpec) -> bool:
     """Whether the goal point is the end effector itself, moved by the action's first axes."""
     if position_scale(spec) is None or spec.goal_nodes:
         return False
-    source = list(spec.relabel_sources or spec.relabel_indices)[:spec.position_dims]
-    return source == list(range(spec.position_dims))
+    return bool(spec.goal_position_slots) and spec.goal_point_slot == 0
 
 
 def final_approach(spec: TaskSpec, action: np.ndarray, state: np.ndarray, goal_position,

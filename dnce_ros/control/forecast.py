@@ -684,10 +684,8 @@ class ReachForecaster:
         self.goal_repr = None
         self.non_finite = 0
         self.prior = calibration.geometric_prior(critic.bins, self.gamma)
-        # Where relabelling copies state entries into the goal half (``goal_distance``).
-        self._relabel_to = np.asarray(spec.relabel_indices, dtype=np.int64)
-        self._relabel_from = np.asarray(spec.relabel_sources or spec.relabel_indices,
-                                        dtype=np.int64)
+        # The state entries that relabelling copies into the goal half (``goal_distance``).
+        self._relabelled = np.asarray(spec.relabel_indices, dtype=np.int64)
         if (critic.sa_in, critic.g_in) != (spec.state_dim + spec.action_dim, spec.state_dim):
             raise ForecastUnavailable(
                 f'critic input sizes {critic.sa_in}/{critic.g_in}, task {spec.name} needs '
@@ -704,9 +702,9 @@ class ReachForecaster:
         """
         Return what ``forecast`` needs of one goal: ``NumpyCritic.fold_goal`` and the distance.
 
-        ``goal_from_state(s) - goal`` is ``gap0 + scatter(s[sources])`` (relabelling copies
-        state entries into the goal half and adds a constant offset), so the map's
-        ``goal_distance`` is sqrt(c + |s[sources] + gap0[indices]|^2) with the rest of the
+        ``goal_from_state(s) - goal`` is ``gap0 + scatter(s[indices])`` (relabelling copies
+        state entries into the same indices of the goal half), so the map's
+        ``goal_distance`` is sqrt(c + |s[indices] + gap0[indices]|^2) with the rest of the
         gap (c) folded here once per goal: a step then costs ~2 us instead of ~12 us of
         ``goal_from_state``.
         """
@@ -715,12 +713,12 @@ class ReachForecaster:
             folded = self.critic.fold_goal(self.critic.encode_goal(goal)[0])
         gap0 = self.spec.goal_from_state(np.zeros(self.spec.state_dim)) - goal
         rest = np.ones(gap0.size, dtype=bool)
-        rest[self._relabel_to] = False
-        return (*folded, goal, float(gap0[rest] @ gap0[rest]), gap0[self._relabel_to])
+        rest[self._relabelled] = False
+        return (*folded, goal, float(gap0[rest] @ gap0[rest]), gap0[self._relabelled])
 
     def goal_distance(self, state, folded) -> float:
         """Return the ``goal_distance`` feature of one state for a ``fold``ed goal."""
-        gap = np.asarray(state, dtype=np.float64)[self._relabel_from] + folded[4]
+        gap = np.asarray(state, dtype=np.float64)[self._relabelled] + folded[4]
         return math.sqrt(folded[3] + float(gap @ gap))
 
     def _values(self, names, state, folded, dist, expected, p50, p90, log_q) -> dict:

@@ -111,11 +111,16 @@ class NodeProcess:
             return ''
         if self._pump is not None and not self.alive():
             self._pump.join(2.0)  # what it wrote before it died is in the file
-        tail: list[str] = []
-        for path in reversed(log_files(self.log_path, self.log.backups)):
-            tail = path.read_text(errors='replace').splitlines() + tail
-            if len(tail) >= lines:
-                break
+        for _ in range(5):
+            tail: list[str] = []
+            try:
+                for path in reversed(log_files(self.log_path, self.log.backups)):
+                    tail = path.read_text(errors='replace').splitlines() + tail
+                    if len(tail) >= lines:
+                        break
+            except FileNotFoundError:
+                continue  # the pump rolled the files between listing and reading: list again
+            return '\n'.join(tail[-lines:])
         return '\n'.join(tail[-lines:])
 
     def stop(self, timeout: float = 5.0) -> int:
