@@ -33,7 +33,8 @@ for name, label, style in [('old_seed0.csv', 'block in both slots, seed 0', 'C0:
     ax_s.plot(steps, success, style, label=label)
     ax_d.plot(steps, distance, style, label=label)
 ax_s.axhline(0.10, color='grey', lw=0.8)
-ax_s.text(0, 0.11, 'goals inside the radius at the start (2 of 20)', color='grey', fontsize=8)
+ax_s.text(0, 0.06, 'floor: the 2 of 20 goals inside the radius at the start', color='grey',
+          fontsize=8)
 ax_s.set(xlabel='env steps', ylabel='success (20 evaluation episodes)', ylim=(0, 1),
          title='fetch_push, DNCE (Table 1), bf16, one CPU thread')
 ax_d.set(xlabel='env steps', ylabel="block's final distance to the goal [m]",
