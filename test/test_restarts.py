@@ -74,7 +74,12 @@ class Watcher:
 
 
 def _kill_mid_episode(watcher, group, child) -> int:
-    """Send a goal, let 60 steps run, SIGKILL ``child``, watch 1 s; return the steps by then."""
+    """
+    Send a goal, let 60 steps run, SIGKILL ``child``; return the steps seen once none arrive.
+
+    Observations the sim sent before the kill may still be on their way to the watcher (many
+    under load), so the count is taken when 0.5 s pass without one (at most 5 s of draining).
+    """
     wait_until(lambda: watcher.graph_ready(), 60.0, watcher.spin, group,
                'sim_bridge and policy_node')
     watcher.send_goal()
@@ -83,11 +88,12 @@ def _kill_mid_episode(watcher, group, child) -> int:
     os.kill(child.proc.pid, signal.SIGKILL)
     child.proc.wait(10)
     group.children.remove(child)
-    killed_at = len(watcher.stamps)
-    deadline = time.monotonic() + 1.0
-    while time.monotonic() < deadline:
+    seen, quiet_since, deadline = len(watcher.stamps), time.monotonic(), time.monotonic() + 5.0
+    while time.monotonic() - quiet_since < 0.5 and time.monotonic() < deadline:
         watcher.spin()
-    return killed_at
+        if len(watcher.stamps) != seen:
+            seen, quiet_since = len(watcher.stamps), time.monotonic()
+    return seen
 
 
 def test_a_killed_policy_node_is_replaced_and_the_lockstep_episode_completes(tmp_path, ros):
@@ -97,9 +103,11 @@ def test_a_killed_policy_node_is_replaced_and_the_lockstep_episode_completes(tmp
         sim = group.start('sim_bridge', LONG, env=env, log_dir=tmp_path)
         first = group.start('policy_node', {'task': 'fetch_reach'}, env=env,
                             log_dir=tmp_path / 'first')
-        killed_at = _kill_mid_episode(watcher, group, first)
-        stalled = len(watcher.stamps)
-        assert stalled - killed_at <= 2, 'the sim must wait for an answer, not run on'
+        settled = _kill_mid_episode(watcher, group, first)
+        deadline = time.monotonic() + 1.0  # a sim running on would step ~100 times in this
+        while time.monotonic() < deadline:
+            watcher.spin()
+        assert len(watcher.stamps) == settled, 'the sim must wait for an answer, not run on'
         assert sim.alive() and not watcher.ends
         group.start('policy_node', {'task': 'fetch_reach'}, env=env, log_dir=tmp_path / 'new')
         wait_until(lambda: watcher.ends, 120.0, watcher.spin, group, 'the episode to end')
