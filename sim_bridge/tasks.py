@@ -121,9 +121,6 @@ class TaskSpec:
     def obs_dim(self) -> int:
         return 2 * self.state_dim
 
-    def _offset(self, dtype) -> np.ndarray | None:
-        return np.asarray(self.goal_offset, dtype=dtype) if self.goal_offset else None
-
     def goal_from_position(self, position) -> np.ndarray:
         """Goal half of the observation for a commanded position."""
         if self.is_image:
@@ -135,11 +132,10 @@ class TaskSpec:
             goal[self.nearest_node(xyz)] = 1.0
             return goal
         goal = np.array(self.goal_template, dtype=np.float64)
+        offset = np.asarray(self.goal_offset or np.zeros(goal.size), dtype=np.float64)
         n = self.position_dims
         for start in self.goal_position_slots:
-            goal[start:start + n] = xyz[:n]
-            if self.goal_offset:
-                goal[start:start + n] += self._offset(np.float64)[start:start + n]
+            goal[start:start + n] = xyz[:n] + offset[start:start + n]
         return goal
 
     def state_from_obs(self, obs: np.ndarray) -> np.ndarray:
