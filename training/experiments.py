@@ -51,6 +51,10 @@ TOY = {'hidden': (64, 64), 'repr_dim': 16, 'batch_size': 64, 'min_replay': 400,
 REDUCED = {'min_replay': 2000, 'replay_capacity': 200_000, 'updates_per_env_step': 0.25,
            'eval_every': 2000, 'eval_episodes': 20}
 # The algorithms of the claims first: a grid stopped early (seed-major) has them.
+# The manipulation grids: Table 1 as it stands, in bf16 GEMMs (fp32 master weights, losses and
+# Adam), which the shipped push policies were trained with and which is 1.8x fp32 on this
+# CPU (docs/RESULTS.md, seed-batched training). Algorithms the engine cannot batch stay fp32.
+MANIPULATION = {'precision': 'bf16'}
 ALL_ALGOS = ('dnce', 'cnce', 'mc_regression', 'distance_classifier', 'c_learning', 'dnce_tc',
              'dnce_tc1', 'ensemble')
 
@@ -138,38 +142,40 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                'fetch_push, sawyer_push: DNCE succeeds where the MC distance methods '
                '(mc_regression, distance_classifier) fail',
                _cells([('fetch_push', ()), ('sawyer_push', ())],
-                      ('dnce', 'mc_regression', 'distance_classifier'), {}),
+                      ('dnce', 'mc_regression', 'distance_classifier'), MANIPULATION),
                steps=200_000, paper_steps=1_000_000, measure='success'),
     Experiment('fig4', 'Fig. 4',
                'DNCE beats CNCE and C-learning on fetch_push, sawyer_push, sawyer_bin; '
                'consistency reaches 60 % on fetch_push 2.8e5 steps sooner and adds +16 % / '
                '+13 % asymptotic success on sawyer_push / sawyer_bin',
                _cells([('fetch_push', ()), ('sawyer_push', ()), ('sawyer_bin', ())],
-                      ('dnce', 'dnce_tc', 'cnce', 'c_learning'), {}),
+                      ('dnce', 'dnce_tc', 'cnce', 'c_learning'), MANIPULATION),
                steps=500_000, paper_steps=1_000_000, measure='success'),
     Experiment('fig6', 'Fig. 6 (App. D.1)',
                'DNCE beats TD3+HER on all but the easiest task (fetch_reach)',
                _cells([(t, ()) for t in ('fetch_reach', 'fetch_push', 'sawyer_push',
-                                         'sawyer_bin')], ('dnce', 'td3_her'), {}),
+                                         'sawyer_bin')], ('dnce', 'td3_her'), MANIPULATION),
                steps=500_000, paper_steps=1_000_000, measure='success'),
     Experiment('fig7', 'Fig. 7 (App. D.1)',
                'DNCE beats goal-conditioned supervised learning (GCSL) on most tasks',
                _cells([(t, ()) for t in ('fetch_reach', 'fetch_push', 'sawyer_push',
-                                         'sawyer_bin')], ('dnce', 'gcsl'), {}),
+                                         'sawyer_bin')], ('dnce', 'gcsl'), MANIPULATION),
                steps=500_000, paper_steps=1_000_000, measure='success'),
     Experiment('fig9', 'Fig. 9',
                'fetch_push: the last-layer ensemble is +10 % over CNCE, DNCE +7 % over the '
                'ensemble, DNCE + consistency +15 % over the ensemble',
-               _cells([('fetch_push', ())], ('cnce', 'ensemble', 'dnce', 'dnce_tc'), {}),
+               _cells([('fetch_push', ())], ('cnce', 'ensemble', 'dnce', 'dnce_tc'),
+                      MANIPULATION),
                steps=500_000, paper_steps=1_000_000, measure='success'),
     Experiment('fig11', 'Fig. 11',
                '1-step consistency (Eq. 14) does not help, multi-step (Eq. 18) does',
                _cells([('fetch_push', ()), ('sawyer_push', ())],
-                      ('dnce', 'dnce_tc1', 'dnce_tc'), {}),
+                      ('dnce', 'dnce_tc1', 'dnce_tc'), MANIPULATION),
                steps=500_000, paper_steps=1_000_000, measure='success'),
     Experiment('fig12', 'Fig. 12',
                'sawyer_push: 11, 21, 51 or 101 bins perform alike',
-               tuple(Cell('sawyer_push', 'dnce', (), (('bins', h),)) for h in (11, 21, 51, 101)),
+               tuple(Cell('sawyer_push', 'dnce', (), (('bins', h), ('precision', 'bf16')))
+                     for h in (11, 21, 51, 101)),
                steps=200_000, paper_steps=1_000_000, measure='success'),
     Experiment('offsets', 'ours (beyond the paper)',
                "Eq. 6 / Eq. 12 with the replay's truncated offset law instead of Geom(gamma): "
