@@ -127,7 +127,7 @@ def test_td3_her_delays_the_actor_and_moves_both_targets_only_with_it():
     assert set(agent.update(batch)) == set(second)  # update 3 reports the last actor step
 
 
-def test_td3_exploration_is_random_first_then_the_mode_plus_small_noise():
+def test_td3_exploration_is_random_first_then_the_mode_plus_noise_or_a_random_action():
     agent = Agent(SPEC, small_config('td3_her'), torch.device('cpu'))
     obs = np.zeros((2000, SPEC.obs_dim), dtype=np.float32)
     first = agent.act(obs, deterministic=False)  # before any update: uniform on the box
@@ -135,7 +135,19 @@ def test_td3_exploration_is_random_first_then_the_mode_plus_small_noise():
     agent.updates = 1
     mode = agent.act(obs, deterministic=True)
     noisy = agent.act(obs, deterministic=False)
-    assert 0.08 < (noisy - mode).std(0).min() and (noisy - mode).std(0).max() < 0.12
+    assert np.abs(noisy).max() <= 1.0
+    # 70 % of the rows are the mode plus N(0, 0.1^2): within 0.3 (3 sigma) in all four
+    # coordinates with probability 0.9973^4. The other 30 % (HER's random_eps) are uniform
+    # on the box, within 0.3 of the mode with the probability prod_j |[m_j -+ 0.3] & [-1, 1]|/2.
+    near = np.abs(noisy - mode).max(1) < 0.3
+    m = mode[0]
+    uniform_near = np.prod((np.minimum(m + 0.3, 1) - np.maximum(m - 0.3, -1)) / 2)
+    expected = 0.7 * 0.9973 ** 4 + 0.3 * uniform_near
+    assert abs(near.mean() - expected) < 0.04   # 2000 rows: 4 sigma is 0.04
+    # The near rows are the Gaussian's (3-sigma truncated: std 0.099).
+    assert 0.085 < (noisy - mode)[near].std(0).min() and (noisy - mode)[near].std(0).max() < 0.11
+    # The far rows are uniform on the box: their mean is near 0 whatever the mode.
+    assert np.abs(noisy[~near].mean(0)).max() < 0.15
 
 
 def test_gcsl_has_no_critic_and_fits_the_actions_of_its_hindsight_goals():

@@ -228,6 +228,19 @@ def test_td3_her_critic_loss_sums_the_twins_mean_squared_errors_by_hand():
     assert losses.deterministic_actor_loss(t([1.0, -3.0])).item() == pytest.approx(1.0)
 
 
+def test_deterministic_actor_loss_adds_her_action_penalty_by_hand():
+    q1 = t([1.0, -3.0]).requires_grad_(True)
+    action = t([[0.5, -1.0], [0.0, 0.2]]).requires_grad_(True)
+    # -mean(1, -3) = 1; mean of the squares (0.25 + 1 + 0 + 0.04) / 4 = 0.3225.
+    value = losses.deterministic_actor_loss(q1, action, action_l2=0.5)
+    assert value.item() == pytest.approx(1.0 + 0.5 * 0.3225, rel=1e-12)
+    value.backward()
+    # d/da of 0.5 * mean(a^2) over 4 entries: 0.5 * 2 a / 4 = a / 4; d/dq1 = -1 / 2.
+    np.testing.assert_allclose(action.grad.numpy(), action.detach().numpy() / 4, rtol=1e-12)
+    np.testing.assert_allclose(q1.grad.numpy(), [-0.5, -0.5], rtol=1e-12)
+    assert losses.deterministic_actor_loss(q1, action, 0.0).item() == pytest.approx(1.0)
+
+
 def gaussian_log_pdf(x, mean, log_std):
     return -0.5 * ((x - mean) / math.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
 

@@ -36,6 +36,9 @@ C_LEARNING_MAX_WEIGHT = 20.0
 # TD3 (Fujimoto et al. 2018): target policy smoothing noise N(0, 0.2^2) clipped to +-0.5 and
 # exploration noise N(0, 0.1^2), in units of the [-1, 1] action box.
 TD3_TARGET_NOISE, TD3_NOISE_CLIP, TD3_EXPLORATION_NOISE = 0.2, 0.5, 0.1
+# HER (Andrychowicz et al. 2017; the baselines' her defaults): a uniform random action with
+# probability 0.3 while exploring (random_eps), and the actor's L2 action penalty (action_l2).
+HER_RANDOM_ACTION_RATIO, HER_ACTION_L2 = 0.3, 1.0
 # HER 'future' with k = 4 relabelled goals per original one: 1 - 1/(1 + k) = 0.8 of the goals.
 HER_FUTURE_RATIO = 0.8
 
@@ -181,7 +184,9 @@ class Agent:
         Exploring is sampling the Gaussian, except for TD3's deterministic actor: uniform
         random actions before its first update (TD3's start steps; ``min_replay`` is
         collected "with random actions"), then the mode plus N(0, 0.1^2) noise, clipped to
-        the action box.
+        the action box, replaced by a uniform random action with probability 0.3 (HER's
+        random_eps: the sparse reward needs states the near-deterministic policy never
+        visits).
         """
         with torch.no_grad():
             obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
@@ -196,6 +201,9 @@ class Agent:
                 else:
                     noise = torch.randn(mode.shape, generator=self.generator)
                     action = (mode.cpu() + TD3_EXPLORATION_NOISE * noise).clamp(-1.0, 1.0)
+                    uniform = torch.rand(mode.shape, generator=self.generator) * 2 - 1
+                    random_row = torch.rand(mode.shape[:-1] + (1,), generator=self.generator)
+                    action = torch.where(random_row < HER_RANDOM_ACTION_RATIO, uniform, action)
         return action.cpu().numpy()
 
     def to_tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -410,7 +418,7 @@ class Agent:
 
     def _actor_deterministic(self, b) -> dict[str, float]:
         """
-        TD3's actor step: maximise Q1(s, mu(s, g), g) with mu = tanh(mean), the mode.
+        TD3's actor step: maximise Q1(s, mu(s, g), g) - mean(mu^2) with mu = tanh(mean).
 
         The actor network is the Gaussian one of the other algorithms, so checkpoints,
         evaluation and the policy node's numpy actor (which acts with the mode) read it
@@ -420,7 +428,7 @@ class Agent:
         action = self.actor.mode(self.policy_obs(b['state'], b['goal']))
         with frozen(self.critic):
             q1 = self.critic.q1_value(b['state'], action, b['goal'])
-        actor_loss = losses.deterministic_actor_loss(q1)
+        actor_loss = losses.deterministic_actor_loss(q1, action, HER_ACTION_L2)
         norm = descend(self.actor_optimizer, actor_loss, self.actor)
         return {'actor_loss': actor_loss.item(), 'actor_grad_norm': norm}
 

@@ -75,7 +75,8 @@ ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
               'with the contrastive NCE loss in every bin', distributional=True),
     Algorithm('td3_her', 'TD3 + HER (App. D.1, Fig. 6; Fujimoto et al. 2018, Andrychowicz et '
               'al. 2017): twin MLP Q critics on the sparse success reward, EMA targets, '
-              'deterministic actor with delayed updates, HER future goals (ratio 0.8)',
+              'deterministic actor with delayed updates, HER future goals (ratio 0.8), '
+              "HER's action penalty and random actions",
               temporal_difference=True, critic='mlp', actor='deterministic', policy_delay=2,
               hindsight='uniform', success_reward=True),
     Algorithm('gcsl', 'GCSL (App. D.1, Figs. 6-7; Ghosh et al. 2019): maximum likelihood of '

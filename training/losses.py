@@ -150,9 +150,20 @@ def td3_her_critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return ((q - target.detach()[:, None]) ** 2).mean(0).sum()
 
 
-def deterministic_actor_loss(q1: torch.Tensor) -> torch.Tensor:
-    """TD3's actor loss: -mean Q1(s, mu(s, g), g), ``q1`` (B,) at the policy's own action."""
-    return -q1.mean()
+def deterministic_actor_loss(q1: torch.Tensor, action: torch.Tensor | None = None,
+                             action_l2: float = 0.0) -> torch.Tensor:
+    """
+    TD3's actor loss -mean Q1(s, mu(s, g), g), plus HER's action penalty.
+
+    ``q1`` (B,) is Q1 at the policy's own action ``action`` (B, A), in units of the [-1, 1]
+    box. HER (Andrychowicz et al. 2017, ``action_l2 = 1``) adds action_l2 * mean(mu^2) over
+    every row and coordinate: without it the deterministic actor drifts to the box's corners,
+    where tanh saturates and its gradient vanishes.
+    """
+    loss = -q1.mean()
+    if action is not None and action_l2:
+        loss = loss + action_l2 * action.pow(2).mean()
+    return loss
 
 
 GCSL_ACTION_EPS = 1e-6
