@@ -122,6 +122,21 @@ def test_bf16_without_support_falls_back_to_fp32_with_one_warning(monkeypatch):
         seed_batch.resolve_precision('fp16', torch.device('cpu'))
 
 
+def test_auto_precision_takes_bf16_only_where_it_is_native(monkeypatch):
+    monkeypatch.setattr(seed_batch, '_warned_bf16', False)
+    cpu = torch.device('cpu')
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')   # choosing is not falling back: no warning
+        assert seed_batch.resolve_precision('auto', cpu, native=lambda device: True) == 'bf16'
+        assert seed_batch.resolve_precision('auto', cpu, native=lambda device: False) == 'fp32'
+    # An explicit bf16 is honoured where it can be computed, native or not.
+    assert seed_batch.resolve_precision('bf16', cpu, supported=lambda device: True,
+                                        native=lambda device: False) == 'bf16'
+    # Native implies computable: the CPU check never claims what oneDNN cannot do.
+    assert not seed_batch.bf16_native(cpu) or seed_batch.bf16_supported(cpu)
+    assert TrainConfig(precision='auto').validate() is None
+
+
 def test_duplicate_seeds_are_refused(tmp_path):
     with pytest.raises(ValueError, match='lists 1, 3 more than once'):
         train_seeds(TrainConfig(), [1, 3, 1, 3, 2], tmp_path)

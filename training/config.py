@@ -89,7 +89,9 @@ class TrainConfig:
     # Not a learner_node parameter: only dnce train batches updates (training.seed_batch).
     precision: str = setting('fp32', 'GEMM precision of batched updates: fp32 | bf16 (fp32 '
                              'master weights, losses and Adam; bf16 falls back to fp32 where '
-                             'unsupported).', choices=('fp32', 'bf16'), ros=False)
+                             'unsupported) | auto (bf16 where the GPU or CPU multiplies it '
+                             'natively, else fp32).', choices=('fp32', 'bf16', 'auto'),
+                             ros=False)
 
     @classmethod
     def from_yaml(cls, path: str | Path | None = None, **overrides) -> 'TrainConfig':

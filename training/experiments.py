@@ -52,9 +52,9 @@ REDUCED = {'min_replay': 2000, 'replay_capacity': 200_000, 'updates_per_env_step
            'eval_every': 2000, 'eval_episodes': 20}
 # The algorithms of the claims first: a grid stopped early (seed-major) has them.
 # The manipulation grids: Table 1 as it stands, in bf16 GEMMs (fp32 master weights, losses and
-# Adam), which the shipped push policies were trained with and which is 1.8x fp32 on this
-# CPU (docs/RESULTS.md, seed-batched training). Algorithms the engine cannot batch stay fp32.
-MANIPULATION = {'precision': 'bf16'}
+# Adam) where they are native, as the shipped push policies were trained (1.8x fp32 on an AMX
+# CPU, docs/RESULTS.md); fp32 on CPUs that only emulate bf16, where it is 3x slower.
+MANIPULATION = {'precision': 'auto'}
 ALL_ALGOS = ('dnce', 'cnce', 'mc_regression', 'distance_classifier', 'c_learning', 'dnce_tc',
              'dnce_tc1', 'ensemble')
 
@@ -174,7 +174,7 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                steps=500_000, paper_steps=1_000_000, measure='success'),
     Experiment('fig12', 'Fig. 12',
                'sawyer_push: 11, 21, 51 or 101 bins perform alike',
-               tuple(Cell('sawyer_push', 'dnce', (), (('bins', h), ('precision', 'bf16')))
+               tuple(Cell('sawyer_push', 'dnce', (), (('bins', h), ('precision', 'auto')))
                      for h in (11, 21, 51, 101)),
                steps=200_000, paper_steps=1_000_000, measure='success'),
     Experiment('offsets', 'ours (beyond the paper)',

@@ -31,7 +31,7 @@ from sim_bridge import tasks
 from training import losses, quantities
 from training.networks import LOG_STD_MAX, LOG_STD_MIN, squashed_gaussian
 
-PRECISIONS = ('fp32', 'bf16')
+PRECISIONS = ('fp32', 'bf16', 'auto')
 _DTYPES = {'fp32': torch.float32, 'bf16': torch.bfloat16}
 _warned_bf16 = False
 
@@ -87,11 +87,34 @@ def bf16_supported(device: torch.device) -> bool:
                 and torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
-def resolve_precision(precision: str, device: torch.device, supported=bf16_supported) -> str:
-    """Return the precision to train in: bf16 falls back to fp32 (one warning) if unsupported."""
+def bf16_native(device: torch.device) -> bool:
+    """
+    Whether bfloat16 GEMMs are faster than fp32 here: CUDA with bf16, or a CPU that multiplies
+    bf16 natively (AVX512-BF16 or AMX).
+
+    oneDNN also computes bf16 on plain AVX-512 by converting to fp32, which is ~3x slower than
+    fp32 itself (seen on an AVX-512 Xeon without AVX512-BF16): there bf16 is supported but
+    not native.
+    """
+    if device.type == 'cuda':
+        return torch.cuda.is_bf16_supported()
+    native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    return bool(native and bf16_supported(device))
+
+
+def resolve_precision(precision: str, device: torch.device, supported=bf16_supported,
+                      native=bf16_native) -> str:
+    """
+    Return the precision to train in.
+
+    'auto' is bf16 where it is native (faster), else fp32; bf16 falls back to fp32 (one
+    warning) where it cannot be computed at all.
+    """
     global _warned_bf16
     if precision not in PRECISIONS:
         raise ValueError(f'precision must be one of {", ".join(PRECISIONS)}, got {precision!r}')
+    if precision == 'auto':
+        return 'bf16' if native(device) else 'fp32'
     if precision == 'bf16' and not supported(device):
         if not _warned_bf16:
             warnings.warn(f'precision bf16 is not supported on this {device.type} (no native '
