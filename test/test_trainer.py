@@ -1,8 +1,11 @@
 """`dnce train` end to end on a tiny budget: logs, checkpoints, resume, bad config."""
 import csv
 import json
+import re
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -110,3 +113,51 @@ def test_trainer_and_learner_share_one_run_directory_owner(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match='does not exist'):
         learner_core.LearnerCore(TrainConfig(**TINY), tmp_path / 'none',
                                  require_checkpoint=True)
+
+
+@pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_checkpoints_between_evaluations_and_the_run_resumes_from_there(tmp_path,
+                                                                                 signum):
+    out = tmp_path / 'run'
+    cmd = [sys.executable, '-m', 'dnce_ros.cli.main', 'train', '--task', 'fetch_reach',
+           '--steps', '1000000', '--min-replay', '200', '--eval-every', '200',
+           '--eval-episodes', '1', '--num-envs', '2', '--batch-size', '16', '--hidden', '32',
+           '32', '--repr-dim', '8', '--bins', '5', '--replay-capacity', '5000', '--quiet',
+           '--out', str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not _progress_rows(out / 'progress.csv') and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()[1]
+            time.sleep(0.2)
+        assert _progress_rows(out / 'progress.csv'), 'no evaluation within 120 s'
+        time.sleep(1.0)   # into the next interval: the last evaluation's checkpoint is older
+        proc.send_signal(signum)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signum, stderr
+    name = signal.Signals(signum).name
+    stopped_at = int(re.search(rf'stopped by {name} at (\d+) env steps', stderr).group(1))
+    assert '--resume' in stderr and 'Traceback' not in stderr
+    _, meta = checkpoint.read(out / 'checkpoint.safetensors')
+    last_eval = int(_progress_rows(out / 'progress.csv')[-1]['env_steps'])
+    # What was trained after the last evaluation is in the checkpoint, not lost (equal only
+    # if the signal came during an evaluation).
+    assert meta['counters']['env_steps'] == stopped_at >= last_eval
+    assert meta['replay_transitions'] > 0 and (out / 'replay.npz').exists()
+    assert not (out / 'summary.json').exists()   # an unfinished run is not a finished one
+    resumed = train(TrainConfig(**{**TINY, 'total_env_steps': stopped_at + 100}), out,
+                    resume=True, progress=False)
+    assert resumed['env_steps'] == stopped_at + 100
+    # The next evaluation keeps the schedule: the next multiple of 200, or the budget's end.
+    rows = [int(r['env_steps']) for r in _progress_rows(out / 'progress.csv')]
+    assert rows[-1] == stopped_at + 100 and all(r % 200 == 0 for r in rows[:-1])
+
+
+def _progress_rows(path):
+    try:
+        with open(path) as f:
+            return list(csv.DictReader(f))
+    except FileNotFoundError:
+        return []

@@ -89,9 +89,9 @@ def bf16_supported(device: torch.device) -> bool:
 
 def bf16_native(device: torch.device) -> bool:
     """
-    Whether bfloat16 GEMMs are faster than fp32 here: CUDA with bf16, or a CPU that multiplies
-    bf16 natively (AVX512-BF16 or AMX).
+    Whether bfloat16 GEMMs are faster than fp32 here.
 
+    That is CUDA with bf16, or a CPU that multiplies bf16 natively (AVX512-BF16 or AMX).
     oneDNN also computes bf16 on plain AVX-512 by converting to fp32, which is ~3x slower than
     fp32 itself (seen on an AVX-512 Xeon without AVX512-BF16): there bf16 is supported but
     not native.

@@ -15,8 +15,11 @@ batches the same way across tasks of one shape (sawyer_push and sawyer_bin), int
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -29,7 +32,50 @@ from training.agent import pick_device
 from training.config import TrainConfig
 from training.learner_core import CSV_FIELDS, LearnerCore, NonFiniteLoss
 
-__all__ = ['CSV_FIELDS', 'NonFiniteLoss', 'train', 'train_runs', 'train_seeds', 'train_tasks']
+__all__ = ['CSV_FIELDS', 'NonFiniteLoss', 'TrainingStopped', 'train', 'train_runs',
+           'train_seeds', 'train_tasks']
+
+
+class TrainingStopped(Exception):
+    """SIGINT or SIGTERM stopped training after every run wrote its checkpoint."""
+
+    def __init__(self, signum: int, env_steps: int, out_dirs: list[Path]):
+        self.signum, self.env_steps, self.out_dirs = signum, env_steps, out_dirs
+        name = signal.Signals(signum).name
+        where = ', '.join(str(d) for d in out_dirs)
+        super().__init__(f'stopped by {name} at {env_steps} env steps; checkpoint and replay '
+                         f'written to {where}: continue with --resume')
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum   # the shell's code for this signal: 130 SIGINT, 143 SIGTERM
+
+
+@contextlib.contextmanager
+def _stop_requests():
+    """
+    Record SIGINT/SIGTERM instead of dying, so the loop checkpoints before it stops.
+
+    Up to ``eval_every`` steps of work would be lost to a plain kill. A second signal stops at
+    once (KeyboardInterrupt). Outside the main thread (a Ray worker, a test's thread) signals
+    cannot be caught and nothing changes.
+    """
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def handle(signum, frame):
+        if received:
+            raise KeyboardInterrupt
+        received.append(signum)
+
+    previous = {sig: signal.signal(sig, handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield received
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _plot(out_dir: Path, rows: list[dict]) -> None:
@@ -195,14 +241,42 @@ def _train(configs: list[TrainConfig], out_dirs: list[Path], resume: bool, devic
     lead = runs[0].counters
     for run in runs:
         run.core.start_clock()
-    update_credit = 0.0
-    every = config.eval_every
-    next_eval = (lead['env_steps'] // every + 1) * every
+    next_eval = (lead['env_steps'] // config.eval_every + 1) * config.eval_every
     names = sorted({c.task for c in configs}, key=[c.task for c in configs].index)
     label = f'{config.algo} {"+".join(names)}' + (f' x{len(runs)} runs' if len(runs) > 1 else '')
     bar = tqdm(total=config.total_env_steps, initial=lead['env_steps'], disable=not progress,
                unit='step', desc=label, mininterval=2.0)
+    with _stop_requests() as stop:
+        _loop(runs, engine, config, bar, next_eval, stop)
+    bar.close()
+    summaries = []
+    for run in runs:
+        _plot(run.core.out_dir, run.core.rows)
+        summary = {**run.summary(), 'batched': engine is not None, 'precision': precision}
+        (run.core.out_dir / 'summary.json').write_text(json.dumps(summary, indent=2))
+        summaries.append(summary)
+    return summaries
+
+
+def _checkpoint(runs: list[_SeedRun], engine) -> None:
+    if engine is not None:
+        engine.export_optimizer_state()
+    for run in runs:
+        run.core.save_checkpoint()
+
+
+def _loop(runs: list[_SeedRun], engine, config: TrainConfig, bar, next_eval: int,
+          stop: list[int]) -> None:
+    """Collect, update and evaluate until the budget is spent or a signal arrives."""
+    lead = runs[0].counters
+    every = config.eval_every
+    update_credit = 0.0
     while lead['env_steps'] < config.total_env_steps:
+        if stop:
+            # Partial episodes are dropped, as on any resume; the rest continues exactly.
+            _checkpoint(runs, engine)
+            bar.close()
+            raise TrainingStopped(stop[0], lead['env_steps'], [r.core.out_dir for r in runs])
         for run in runs:
             run.collect()
         bar.update(config.num_envs)
@@ -217,21 +291,10 @@ def _train(configs: list[TrainConfig], out_dirs: list[Path], resume: bool, devic
                 update_credit -= 1.0
         if lead['env_steps'] >= next_eval or lead['env_steps'] >= config.total_env_steps:
             next_eval += every
-            if engine is not None:
-                engine.export_optimizer_state()
-            for run in runs:
-                row = run.core.evaluate()
-                run.core.save_checkpoint()
-            bar.set_postfix(success=f'{row["eval_success"]:.2f}',
-                            loss=f'{row["critic_loss"]:.3f}')
-    bar.close()
-    summaries = []
-    for run in runs:
-        _plot(run.core.out_dir, run.core.rows)
-        summary = {**run.summary(), 'batched': engine is not None, 'precision': precision}
-        (run.core.out_dir / 'summary.json').write_text(json.dumps(summary, indent=2))
-        summaries.append(summary)
-    return summaries
+            rows = [run.core.evaluate() for run in runs]
+            _checkpoint(runs, engine)
+            bar.set_postfix(success=f'{rows[-1]["eval_success"]:.2f}',
+                            loss=f'{rows[-1]["critic_loss"]:.3f}')
 
 
 def _update(runs: list[_SeedRun], engine) -> None:

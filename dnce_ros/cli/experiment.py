@@ -63,6 +63,7 @@ def parse_seeds(text: str | None) -> list[int] | None:
 
 def run(args) -> int:
     from training import experiments
+    from training.trainer import TrainingStopped
     if args.list:
         for exp in experiments.EXPERIMENTS.values():
             algos = sorted({c.algo for c in exp.cells})
@@ -102,6 +103,10 @@ def run(args) -> int:
     except (experiments.GridMismatch, ConnectionError, ValueError) as exc:
         err('experiment', str(exc).splitlines()[0])
         return 2
+    except TrainingStopped as exc:
+        err('experiment', f'{exc}; continue the grid with `dnce experiment {exp.name} '
+            f'--resume --out {args.out}`')
+        return exc.exit_code
     print(experiments.summary_table(result))
     for cell in result['incomplete']:
         print(f'PARTIAL: {cell[0]} {cell[1]} {cell[2]}: {cell[3]}/{result["seeds_expected"]} '

@@ -48,7 +48,7 @@ def yaml_value(text: str):
 def run(args) -> int:
     from training.config import TrainConfig, default_config_path, fields
     from training.checkpoint import CheckpointError
-    from training.trainer import NonFiniteLoss, train, train_seeds, train_tasks
+    from training.trainer import NonFiniteLoss, TrainingStopped, train, train_seeds, train_tasks
     overrides = {f.name: getattr(args, f.name) for f in fields()}
     config_path = args.config or default_config_path()
     try:
@@ -94,6 +94,9 @@ def run(args) -> int:
     except (KeyError, ValueError, NonFiniteLoss) as exc:
         err('train', exc.args[0] if exc.args else str(exc))
         return 1
+    except TrainingStopped as exc:
+        err('train', str(exc))
+        return exc.exit_code
     print(json.dumps(summary))
     return 0
 
