@@ -1,4 +1,5 @@
 """The non-contrastive baselines of App. D.1 (Figs. 6-7): TD3 + HER and GCSL."""
+import csv
 import json
 import subprocess
 import sys
@@ -13,7 +14,7 @@ from training import checkpoint, seed_batch
 from training.agent import Agent
 from training.config import TrainConfig
 from training.evaluation import evaluate
-from training.networks import TanhGaussianActor
+from training.networks import InputNormalizer, TanhGaussianActor
 from training.replay import EpisodeReplay
 from training.trainer import train
 
@@ -150,6 +151,56 @@ def test_td3_exploration_is_random_first_then_the_mode_plus_noise_or_a_random_ac
     assert np.abs(noisy[~near].mean(0)).max() < 0.15
 
 
+def test_her_normaliser_keeps_the_running_mean_and_variance_and_clips_by_hand():
+    norm = InputNormalizer(3)
+    rng = np.random.default_rng(4)
+    chunks = [rng.normal([1.0, -2.0, 0.0], [0.5, 3.0, 0.0], size=(n, 3)) for n in (5, 1, 40)]
+    for chunk in chunks:
+        norm.update(torch.as_tensor(chunk, dtype=torch.float32))
+    seen = np.concatenate(chunks).astype(np.float32).astype(np.float64)
+    assert norm.count.item() == 46
+    np.testing.assert_allclose(norm.mean.numpy(), seen.mean(0), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(norm.var.numpy(), seen.var(0), rtol=1e-9, atol=1e-12)
+    x = torch.tensor([[1.0, 40.0, 0.02]])
+    got = norm(x)[0].numpy()
+    # Coordinate 0: (1 - mean) / std; 1: far beyond 5 std, clipped; 2: constant 0, so std is
+    # floored at 0.01 and 0.02 maps to 2.
+    assert got[0] == pytest.approx((1 - seen[:, 0].mean()) / seen[:, 0].std(), rel=1e-5)
+    assert got[1] == 5.0 and got[2] == pytest.approx(2.0, rel=1e-5)
+    assert [name for name, _ in norm.named_parameters()] == []   # no optimiser, no EMA
+
+
+def test_td3_her_fits_one_normaliser_to_its_batches_for_all_four_networks():
+    agent = Agent(SPEC, small_config('td3_her', batch_size=32), torch.device('cpu'))
+    replay = slow_walk_replay(episodes=40)
+    rng = np.random.default_rng(5)
+    rows = []
+    for _ in range(3):
+        batch = agent.sample_batch(replay, rng)
+        state = agent.rng_state()
+        relabelled = agent.relabel(batch)       # the goals update() will draw
+        agent.set_rng_state(state)
+        rows.append(np.concatenate([relabelled['state'], relabelled['goal']], 1))
+        agent.update(batch)
+    seen = np.concatenate(rows).astype(np.float32).astype(np.float64)
+    norm = agent.actor.input_norm
+    np.testing.assert_allclose(norm.mean.numpy(), seen.mean(0), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(norm.var.numpy(), seen.var(0), rtol=1e-7, atol=1e-12)
+    for other in (agent.critic, agent.target_critic, agent.target_actor):
+        torch.testing.assert_close(other.input_norm.mean, norm.mean)
+        torch.testing.assert_close(other.input_norm.var, norm.var)
+    # The critic reads normalised [state, goal]: shifting the raw inputs by the running mean
+    # in units of std gives the same values as feeding the normalised inputs to its MLPs.
+    obs = torch.as_tensor(seen[:4], dtype=torch.float32)
+    action = torch.zeros(4, SPEC.action_dim)
+    with torch.no_grad():
+        direct = agent.critic.q1(torch.cat([norm(obs), action], -1))[:, 0]
+        state, goal = obs.split(SPEC.state_dim, dim=1)
+        torch.testing.assert_close(agent.critic.q1_value(state, action, goal), direct)
+    assert not hasattr(Agent(SPEC, small_config('dnce'), torch.device('cpu')).actor,
+                       'input_norm')
+
+
 def test_gcsl_has_no_critic_and_fits_the_actions_of_its_hindsight_goals():
     agent = Agent(SPEC, small_config('gcsl', batch_size=64), torch.device('cpu'))
     assert agent.critic is None and agent.target_critic is None
@@ -184,9 +235,14 @@ def test_td3_her_is_refused_for_image_tasks_and_gcsl_trains_on_images():
 def _numpy_actor_is_the_checkpoints_mode(path, hidden):
     actor = load_actor(path, SPEC, 'cpu')
     assert isinstance(actor, NumpyActor)
-    torch_actor = TanhGaussianActor(SPEC.obs_dim, SPEC.action_dim, hidden)
-    checkpoint.load_into(checkpoint.read(path)[0], {'actor': torch_actor})
-    obs = np.random.default_rng(0).normal(size=(4, SPEC.obs_dim)).astype(np.float32)
+    tensors = checkpoint.read(path)[0]
+    torch_actor = TanhGaussianActor(SPEC.obs_dim, SPEC.action_dim, hidden,
+                                    normalize_input='actor.input_norm.mean' in tensors)
+    checkpoint.load_into(tensors, {'actor': torch_actor})
+    # Around the states the run saw, and far out (beyond the normaliser's clip).
+    rng = np.random.default_rng(0)
+    obs = np.concatenate([rng.normal(1.0, 0.1, size=(4, SPEC.obs_dim)),
+                          rng.normal(0.0, 30.0, size=(4, SPEC.obs_dim))]).astype(np.float32)
     with torch.no_grad():
         expected = torch_actor.mode(torch.as_tensor(obs)).numpy()
     np.testing.assert_allclose(actor(obs, deterministic=True), expected, atol=1e-5)
@@ -206,6 +262,16 @@ def test_train_end_to_end_writes_a_checkpoint_the_numpy_actor_loads_and_resumes(
     prefixes = {k.split('.')[0] for k in tensors}
     assert prefixes == ({'actor', 'critic', 'target_actor', 'target_critic', 'optim'}
                         if algo == 'td3_her' else {'actor', 'optim'})
+    # TD3 + HER's normaliser statistics travel in the checkpoint: fitted, and one for all.
+    norms = sorted(k for k in tensors if '.input_norm.' in k)
+    if algo == 'td3_her':
+        assert tensors['actor.input_norm.count'].item() == 202 * 16   # rows of every update
+        for net in ('critic', 'target_actor', 'target_critic'):
+            for stat in ('count', 'mean', 'var'):
+                torch.testing.assert_close(tensors[f'{net}.input_norm.{stat}'],
+                                           tensors[f'actor.input_norm.{stat}'])
+    else:
+        assert norms == []
     _numpy_actor_is_the_checkpoints_mode(tmp_path / 'checkpoint.safetensors', (32, 32))
     # --resume reads every module back (target networks included) and trains on.
     resumed = train(TrainConfig(algo=algo, **{**TINY, 'total_env_steps': 600}), tmp_path,
@@ -249,3 +315,19 @@ def test_gcsl_learns_to_reach_on_fetch_reach_in_seconds(tmp_path):
     summary = train(config, tmp_path, progress=False)
     assert before['success'] <= 0.05
     assert summary['final_success'] >= 0.25, summary
+
+
+def test_td3_her_learns_to_reach_and_settle_on_fetch_reach(tmp_path):
+    """
+    4000 env steps of TD3 + HER with HER's normaliser, (64, 64) nets: every goal reached.
+
+    Without the normaliser and action penalty the same run reached 0.07 of 100 goals at 1e4
+    steps, its arm in a corner 1.1 m away (docs/EXPERIMENTS.md, Fig. 6 row).
+    """
+    config = TrainConfig(task='fetch_reach', algo='td3_her', seed=0, total_env_steps=4000,
+                         min_replay=1000, eval_every=4000, eval_episodes=20,
+                         hidden=(64, 64), replay_capacity=20_000)
+    summary = train(config, tmp_path, progress=False)
+    assert summary['final_success'] >= 0.8, summary
+    row = list(csv.DictReader(open(tmp_path / 'progress.csv')))[-1]
+    assert float(row['eval_final_distance']) < 0.05   # it stays at the goal, not past it

@@ -93,7 +93,8 @@ class Agent:
             raise ValueError(f'algo {self.algo.name!r} needs goal positions for its reward: '
                              f'state tasks only')
         self.actor = TanhGaussianActor(spec.obs_dim, spec.action_dim, config.hidden,
-                                       self.image_shape).to(device)
+                                       self.image_shape,
+                                       normalize_input=self.algo.input_normalizer).to(device)
         bins = config.bins if self.algo.distributional else 1
 
         def make_critic():
@@ -103,7 +104,8 @@ class Agent:
         self.critic = self.critic_optimizer = None
         if self.algo.critic == 'mlp':
             self.critic = TwinQ(spec.state_dim, spec.action_dim, spec.state_dim,
-                                config.hidden).to(device)
+                                config.hidden,
+                                normalize_input=self.algo.input_normalizer).to(device)
         elif self.algo.critic:
             self.critic = (TwinCritic(make_critic) if self.algo.temporal_difference
                            else make_critic()).to(device)
@@ -271,6 +273,8 @@ class Agent:
             raise KeyError(f'algo {self.algo.name!r} needs batches from Agent.sample_batch '
                            f'(missing {sorted(missing)})')
         b = self.to_tensors(self.relabel(batch))
+        if self.algo.input_normalizer:
+            self._update_normalizers(b)
         metrics: dict[str, float] = {}
         if self.critic is not None:
             critic_loss, metrics = getattr(self, '_critic_' + self.algo.family)(b)
@@ -291,6 +295,19 @@ class Agent:
         metrics.update(self._actor_metrics)
         self.updates += 1
         return metrics
+
+    def _update_normalizers(self, b) -> None:
+        """
+        Fit HER's normaliser to this batch's (state, goal) rows, before either step.
+
+        HER fits it to each new episode's relabelled transitions; the relabelled batches are
+        draws from the same law. One set of statistics, copied into every network that reads
+        [state, goal], so actor, critic and their targets see the same inputs.
+        """
+        master = self.actor.input_norm
+        master.update(torch.cat([b['state'], b['goal']], dim=-1))
+        for module in (self.critic, self.target_critic, self.target_actor):
+            module.input_norm.load_state_dict(master.state_dict())
 
     def _critic_dnce(self, b):
         """Binary NCE per bin (Alg. 1, Eq. 3) [+ temporal consistency, Eq. 14 / 18]."""

@@ -10,6 +10,12 @@ from __future__ import annotations
 import dataclasses
 
 
+# HER's normaliser (Andrychowicz et al. 2017; the baselines' her defaults): std floored at
+# 0.01, normalised inputs clipped to +-5. Here, not in training.networks, so the policy
+# node's numpy actor reads them without importing torch.
+INPUT_NORM_EPS, INPUT_NORM_CLIP = 0.01, 5.0
+
+
 @dataclasses.dataclass(frozen=True)
 class Algorithm:
     name: str
@@ -42,6 +48,9 @@ class Algorithm:
     # The critic learns the sparse reward 1[s_{t+1} reaches g] by the task's success rule
     # (``TaskSpec.goal_reached``), which needs goal positions: state tasks only.
     success_reward: bool = False
+    # HER's running mean/std normaliser of [state, goal] in front of actor and critic
+    # (``networks.InputNormalizer``), fitted to the relabelled training batches.
+    input_normalizer: bool = False
 
     @property
     def family(self) -> str:
@@ -76,9 +85,9 @@ ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
     Algorithm('td3_her', 'TD3 + HER (App. D.1, Fig. 6; Fujimoto et al. 2018, Andrychowicz et '
               'al. 2017): twin MLP Q critics on the sparse success reward, EMA targets, '
               'deterministic actor with delayed updates, HER future goals (ratio 0.8), '
-              "HER's action penalty and random actions",
+              "HER's observation normaliser, action penalty and random actions",
               temporal_difference=True, critic='mlp', actor='deterministic', policy_delay=2,
-              hindsight='uniform', success_reward=True),
+              hindsight='uniform', success_reward=True, input_normalizer=True),
     Algorithm('gcsl', 'GCSL (App. D.1, Figs. 6-7; Ghosh et al. 2019): maximum likelihood of '
               'the replay\'s action for a later state of its episode as the goal; no critic',
               critic='', actor='supervised', hindsight='uniform'),

@@ -7,6 +7,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from training.algorithms import INPUT_NORM_CLIP, INPUT_NORM_EPS
+
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
     layers: list[nn.Module] = []
@@ -156,6 +158,44 @@ class TwinCritic(nn.Module):
                             for q in (self.q1, self.q2)], -1)
 
 
+class InputNormalizer(nn.Module):
+    """
+    HER's observation normaliser (Andrychowicz et al. 2017; the baselines' her Normalizer).
+
+    x -> clip((x - mean) / max(std, 0.01), -5, 5) per coordinate, with the running mean and
+    variance of every row ``update`` has seen. Buffers, not parameters: checkpoints carry the
+    statistics, and neither the optimiser nor the EMA of the target networks touches them.
+    Coordinates that never vary (a goal's unused slots) have std 0 and map to 0 x 100.
+    """
+
+    EPS, CLIP = INPUT_NORM_EPS, INPUT_NORM_CLIP
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.register_buffer('count', torch.zeros((), dtype=torch.float64))
+        self.register_buffer('mean', torch.zeros(dim, dtype=torch.float64))
+        self.register_buffer('var', torch.ones(dim, dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, rows: torch.Tensor) -> None:
+        """Merge the statistics of ``rows`` (N, dim) into the running ones (Chan et al.)."""
+        rows = rows.detach().to(torch.float64).reshape(-1, self.mean.shape[0])
+        n = rows.shape[0]
+        if n == 0:
+            return
+        mean, var = rows.mean(0), rows.var(0, unbiased=False)
+        total = self.count + n
+        delta = mean - self.mean
+        m2 = (self.var * self.count + var * n + delta ** 2 * self.count * n / total)
+        self.mean += delta * n / total
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        std = self.var.sqrt().clamp(min=self.EPS).to(x.dtype)
+        return ((x - self.mean.to(x.dtype)) / std).clamp(-self.CLIP, self.CLIP)
+
+
 class TwinQ(nn.Module):
     """
     TD3's twin critics Q1, Q2(s, a, g) (Fujimoto et al. 2018): two independent MLPs.
@@ -166,18 +206,26 @@ class TwinQ(nn.Module):
     """
 
     def __init__(self, state_dim: int, action_dim: int, goal_dim: int,
-                 hidden: tuple[int, ...] = (256, 256)):
+                 hidden: tuple[int, ...] = (256, 256), normalize_input: bool = False):
         super().__init__()
         self.q1 = mlp(state_dim + goal_dim + action_dim, hidden, 1)
         self.q2 = mlp(state_dim + goal_dim + action_dim, hidden, 1)
+        if normalize_input:   # of [state, goal]; the action is already in [-1, 1]
+            self.input_norm = InputNormalizer(state_dim + goal_dim)
+
+    def _input(self, state, action, goal) -> torch.Tensor:
+        observed = torch.cat([state, goal], dim=-1)
+        if hasattr(self, 'input_norm'):
+            observed = self.input_norm(observed)
+        return torch.cat([observed, action], dim=-1)
 
     def forward(self, state, action, goal) -> torch.Tensor:
-        x = torch.cat([state, goal, action], dim=-1)
+        x = self._input(state, action, goal)
         return torch.cat([self.q1(x), self.q2(x)], dim=-1)
 
     def q1_value(self, state, action, goal) -> torch.Tensor:
         """(B,): Q1 alone, what TD3's actor maximises."""
-        return self.q1(torch.cat([state, goal, action], dim=-1))[..., 0]
+        return self.q1(self._input(state, action, goal))[..., 0]
 
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -205,8 +253,11 @@ class TanhGaussianActor(nn.Module):
     """
 
     def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...] = (256, 256),
-                 image_shape: tuple[int, int, int] | None = None):
+                 image_shape: tuple[int, int, int] | None = None,
+                 normalize_input: bool = False):
         super().__init__()
+        if normalize_input:   # HER's normaliser of the observation [state, goal] (TD3 + HER)
+            self.input_norm = InputNormalizer(obs_dim)
         if image_shape is not None:
             height, width, channels = image_shape
             self.cnn = AtariTorso((height, width, 2 * channels))
@@ -221,6 +272,8 @@ class TanhGaussianActor(nn.Module):
         self.log_std = nn.Linear(width, action_dim)
 
     def _features(self, obs):
+        if hasattr(self, 'input_norm'):
+            obs = self.input_norm(obs)
         return self.cnn(obs) if hasattr(self, 'cnn') else obs
 
     def distribution(self, obs):

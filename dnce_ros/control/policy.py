@@ -16,6 +16,7 @@ import numpy as np
 
 from sim_bridge.tasks import TaskSpec
 from training import checkpoint as ckpt
+from training.algorithms import INPUT_NORM_CLIP, INPUT_NORM_EPS
 
 
 def default_checkpoint(task: str) -> Path:
@@ -35,10 +36,19 @@ class NumpyActor:
                         weights['actor.log_std.bias'].copy())
         self.obs_dim = self.hidden[0][0].shape[0] if self.hidden else self.mean[0].shape[0]
         self.action_dim = self.mean[0].shape[1]
+        # HER's input normaliser (TD3 + HER checkpoints): training.networks.InputNormalizer.
+        self.input_norm = None
+        if 'actor.input_norm.mean' in weights:
+            std = np.maximum(np.sqrt(weights['actor.input_norm.var']), INPUT_NORM_EPS)
+            self.input_norm = (weights['actor.input_norm.mean'].astype(np.float32),
+                               std.astype(np.float32), np.float32(INPUT_NORM_CLIP))
 
     def __call__(self, obs: np.ndarray, deterministic: bool = True,
                  rng: np.random.Generator | None = None) -> np.ndarray:
         x = np.asarray(obs, dtype=np.float32)
+        if self.input_norm is not None:
+            mean, std, clip = self.input_norm
+            x = np.clip((x - mean) / std, -clip, clip)
         for w, b in self.hidden:
             x = np.maximum(x @ w + b, 0.0)
         mean = x @ self.mean[0] + self.mean[1]
@@ -58,7 +68,9 @@ class TorchActor:
         from training.networks import TanhGaussianActor
         self.torch, self.device = torch, torch.device(device)
         self.net = TanhGaussianActor(obs_dim, action_dim, tuple(hidden),
-                                     tuple(image_shape) if image_shape else None).to(self.device)
+                                     tuple(image_shape) if image_shape else None,
+                                     normalize_input='actor.input_norm.mean' in tensors
+                                     ).to(self.device)
         ckpt.load_into(tensors, {'actor': self.net})
         self.obs_dim, self.action_dim = obs_dim, action_dim
 
