@@ -142,6 +142,30 @@ def test_prop1_tiny_end_to_end_resume_rules_and_partial_grid(tmp_path, capsys):
                for r in rows)
 
 
+def test_a_panel_of_a_grid_has_its_own_results_and_shares_the_runs(tmp_path, capsys):
+    panel = experiments.get('predictions').only_tasks(['maze2d_stochastic'])
+    assert panel.name == 'predictions-maze2d_stochastic'
+    assert [c.task for c in panel.cells] == ['maze2d_stochastic']
+    assert panel.cells[0] in experiments.get('predictions').cells   # same config, same runs
+    with pytest.raises(ValueError, match='has no task fetch_push; its tasks: fetch_reach, '
+                                         'maze2d_stochastic'):
+        experiments.get('predictions').only_tasks(['fetch_push'])
+    assert cli.main(['experiment', 'fig6', '--tasks', 'toy_trap', '--out', str(tmp_path)]) == 2
+    assert 'experiment fig6 has no task toy_trap' in capsys.readouterr().err
+    # The whole grid trains; its panel (here: its one task) measures the same runs again.
+    whole = ['experiment', 'prop2', '--seeds', '1', '--steps', '120', '--out', str(tmp_path),
+             '--no-progress']
+    assert cli.main(whole) == 0
+    run = experiments.run_dir(tmp_path, experiments.get('prop2').cells[0], 0, 120)
+    trained = (run / 'checkpoint.safetensors').stat().st_mtime_ns
+    assert cli.main(whole + ['--tasks', 'toy_chain', '--no-train']) == 0
+    assert (run / 'checkpoint.safetensors').stat().st_mtime_ns == trained
+    rows = _rows(tmp_path / 'prop2-toy_chain' / 'results.csv')
+    assert {r['experiment'] for r in rows} == {'prop2-toy_chain'}
+    assert all(r['complete'] == '1' for r in rows)
+    assert _rows(tmp_path / 'prop2' / 'results.csv')   # the whole grid's results stay
+
+
 def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     from training.trainer import train
     cell = experiments.get('prop2').cells[0]

@@ -89,6 +89,23 @@ class Experiment:
     # drops them and runs Table 1 as it stands.
     reduced: bool = False
 
+    def only_tasks(self, task_names) -> 'Experiment':
+        """
+        Return the grid of these tasks' cells only, named ``<name>-<task>+<task>``.
+
+        A panel of a figure, for a machine that cannot run the whole grid. Its own name keeps
+        its grid.json, measures and results apart from the whole grid's; the runs under
+        ROOT/runs are the same and shared.
+        """
+        names = list(dict.fromkeys(task_names))
+        known = sorted({c.task for c in self.cells})
+        unknown = [t for t in names if t not in known]
+        if not names or unknown:
+            raise ValueError(f'experiment {self.name} has no task {", ".join(unknown) or "(none)"}'
+                             f'; its tasks: {", ".join(known)}')
+        cells = tuple(c for c in self.cells if c.task in names)
+        return dataclasses.replace(self, name=f'{self.name}-{"+".join(names)}', cells=cells)
+
     def paper_scale(self) -> 'Experiment':
         """Return this grid at the paper's budget (Table 1 config, ``paper_steps``)."""
         cells = self.cells

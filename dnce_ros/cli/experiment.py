@@ -14,6 +14,9 @@ def add_parser(sub) -> None:
     p.add_argument('--list', action='store_true', help='list the experiments and exit')
     p.add_argument('--seeds', default=None,
                    help='N (seeds 0..N-1), a range A-B or a list A,B,C (default: 5 seeds)')
+    p.add_argument('--tasks', nargs='+', default=None, metavar='TASK',
+                   help="only these tasks' cells (a figure's panels), as the grid "
+                   'NAME-TASK+TASK; runs are shared with the whole grid')
     p.add_argument('--steps', type=int, default=None,
                    help="env steps per run (default: the experiment's stated budget)")
     p.add_argument('--out', default='runs/experiments',
@@ -81,6 +84,10 @@ def run(args) -> int:
         exp = experiments.get(args.name)
         if args.paper_scale:
             exp = exp.paper_scale()
+        if args.tasks:
+            exp = exp.only_tasks(args.tasks)
+        command = f'dnce experiment {args.name}' + (f' --tasks {" ".join(args.tasks)}'
+                                                    if args.tasks else '')
         seeds = parse_seeds(args.seeds)
     except (KeyError, ValueError) as exc:
         err('experiment', exc.args[0])
@@ -92,7 +99,7 @@ def run(args) -> int:
         if args.aggregate:
             if not (Path(args.out) / exp.name / 'grid.json').exists():
                 err('experiment', f'nothing to aggregate: {Path(args.out) / exp.name} has no '
-                    f'grid.json (run `dnce experiment {exp.name} --out {args.out}` first)')
+                    f'grid.json (run `{command} --out {args.out}` first)')
                 return 2
             result = experiments.aggregate(exp, args.out, seeds, args.steps)
         else:
@@ -104,8 +111,8 @@ def run(args) -> int:
         err('experiment', str(exc).splitlines()[0])
         return 2
     except TrainingStopped as exc:
-        err('experiment', f'{exc}; continue the grid with `dnce experiment {exp.name} '
-            f'--resume --out {args.out}`')
+        err('experiment', f'{exc}; continue the grid with `{command} --resume --out '
+            f'{args.out}`')
         return exc.exit_code
     print(experiments.summary_table(result))
     for cell in result['incomplete']:
