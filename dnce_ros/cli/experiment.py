@@ -88,6 +88,9 @@ def run(args) -> int:
             exp = exp.only_tasks(args.tasks)
         command = f'dnce experiment {args.name}' + (f' --tasks {" ".join(args.tasks)}'
                                                     if args.tasks else '')
+        # What --resume needs to find the same grid.json: the seeds and steps asked for.
+        command += ''.join(f' --{flag} {value}' for flag, value in
+                           (('seeds', args.seeds), ('steps', args.steps)) if value is not None)
         seeds = parse_seeds(args.seeds)
     except (KeyError, ValueError) as exc:
         err('experiment', exc.args[0])
