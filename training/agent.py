@@ -302,7 +302,8 @@ class Agent:
 
         HER fits it to each new episode's relabelled transitions; the relabelled batches are
         draws from the same law. One set of statistics, copied into every network that reads
-        [state, goal], so actor, critic and their targets see the same inputs.
+        [state, goal], so actor, critic and their targets see the same inputs (copied, not
+        one shared module: safetensors refuses to save tensors that share memory).
         """
         master = self.actor.input_norm
         master.update(torch.cat([b['state'], b['goal']], dim=-1))

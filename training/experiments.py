@@ -50,11 +50,11 @@ TOY = {'hidden': (64, 64), 'repr_dim': 16, 'batch_size': 64, 'min_replay': 400,
 # (1e4 random steps) so that a run fits a loaded 2-core machine.
 REDUCED = {'min_replay': 2000, 'replay_capacity': 200_000, 'updates_per_env_step': 0.25,
            'eval_every': 2000, 'eval_episodes': 20}
-# The algorithms of the claims first: a grid stopped early (seed-major) has them.
 # The manipulation grids: Table 1 as it stands, in bf16 GEMMs (fp32 master weights, losses and
 # Adam) where they are native, as the shipped push policies were trained (1.8x fp32 on an AMX
 # CPU, docs/RESULTS.md); fp32 on CPUs that only emulate bf16, where it is 3x slower.
 MANIPULATION = {'precision': 'auto'}
+# The algorithms of the claims first: a grid stopped early (seed-major) has them.
 ALL_ALGOS = ('dnce', 'cnce', 'mc_regression', 'distance_classifier', 'c_learning', 'dnce_tc',
              'dnce_tc1', 'ensemble')
 
@@ -191,7 +191,8 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                steps=500_000, paper_steps=1_000_000, measure='success'),
     Experiment('fig12', 'Fig. 12',
                'sawyer_push: 11, 21, 51 or 101 bins perform alike',
-               tuple(Cell('sawyer_push', 'dnce', (), (('bins', h), ('precision', 'auto')))
+               tuple(Cell('sawyer_push', 'dnce', (),
+                          tuple(sorted({'bins': h, **MANIPULATION}.items())))
                      for h in (11, 21, 51, 101)),
                steps=200_000, paper_steps=1_000_000, measure='success'),
     Experiment('offsets', 'ours (beyond the paper)',
