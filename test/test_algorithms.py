@@ -230,8 +230,13 @@ def test_update_bench_runs_and_reports_ratios_first():
     batched = {f'dnce_k{k}_{p}' for k in (1, 2) for p in precisions}
     tc = {f'dnce_tc_k1_{p}' for p in precisions}
     assert set(result['updates_per_s']) == {'dnce', 'dnce_tc', 'cnce', 'literal_alg1', *batched,
-                                            *tc}
-    assert set(result['seed_updates_per_s']) == batched | tc
+                                            *tc, 'cnce_k2_fp32'}
+    assert set(result['seed_updates_per_s']) == batched | tc | {'cnce_k2_fp32'}
+    # Batched against one by one: K x the batched calls/s over the single agent's updates/s.
+    one_by_one = result['ratios']['k2_batched_fp32_vs_one_by_one_fp32']
+    rates = result['updates_per_s']
+    assert one_by_one == pytest.approx(2 * rates['dnce_k2_fp32'] / rates['dnce'], rel=0.02)
+    assert 'cnce_k2_batched_fp32_vs_one_by_one_fp32' in result['ratios']
     # One batched call does the work of every seed it holds.
     flops = result['gflop_per_update']
     assert flops['dnce_k2_fp32'] == pytest.approx(2 * flops['dnce_k1_fp32'], rel=2e-2)

@@ -185,7 +185,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     assert not experiments.run_dir(tmp_path, cell, 1, 200).exists()
 
 
-def test_a_cells_seeds_train_batched_in_one_process_each_as_its_own_run(
+def test_a_cells_seeds_train_in_one_process_each_as_its_own_run(
         tmp_path, monkeypatch):
     from training import trainer
     calls = []
@@ -198,14 +198,15 @@ def test_a_cells_seeds_train_batched_in_one_process_each_as_its_own_run(
     exp = dataclasses.replace(experiments.get('prop2'), cells=experiments.get('prop2').cells[:2])
     assert [c.algo for c in exp.cells] == ['mc_regression', 'dnce']
     experiments.run_grid(exp, tmp_path, seeds=[0, 1], steps=100, progress=False)
-    # dnce batches its two seeds; mc_regression trains seed after seed (seed-major).
+    # dnce trains its two seeds in one process; mc_regression seed after seed (seed-major).
     assert sorted(calls) == sorted([([('mc_regression', 0)], False),
                                     ([('mc_regression', 1)], False),
                                     ([('dnce', 0), ('dnce', 1)], False)])
     for seed in (0, 1):
         summary = json.loads((experiments.run_dir(tmp_path, exp.cells[1], seed, 100)
                               / 'summary.json').read_text())
-        assert (summary['seed'], summary['env_steps'], summary['batched']) == (seed, 100, True)
+        # On a CPU in fp32 the dnce agents update one by one (seed_batch.batching_pays).
+        assert (summary['seed'], summary['env_steps'], summary['batched']) == (seed, 100, False)
 
 
 def test_unreachable_ray_address_is_one_line_and_starts_nothing(tmp_path, capsys):

@@ -1,5 +1,6 @@
 """Seed-batched training: seed k batched = seed k alone; bf16; the refusals of bad input."""
 import csv
+import dataclasses
 import subprocess
 import sys
 import warnings
@@ -160,9 +161,44 @@ def test_too_many_seeds_for_memory_are_refused_with_the_largest_that_fits():
     assert each > 12 * 2 ** 30
 
 
+# seed_batching 'on': the engine even where 'auto' would update DNCE seeds one by one (CPU).
 TINY = dict(task='fetch_reach', total_env_steps=240, min_replay=200, eval_every=120,
             eval_episodes=1, num_envs=2, batch_size=16, hidden=(32, 32), repr_dim=8, bins=5,
-            replay_capacity=5000)
+            replay_capacity=5000, seed_batching='on')
+
+
+@pytest.mark.parametrize('setting, seeds, precision, device, family, batched', [
+    ('auto', 5, 'fp32', 'cpu', 'dnce', False),   # the agent's per-bin groups do less work
+    ('auto', 5, 'fp32', 'cpu', 'cnce', True),    # same work, stacked GEMMs win
+    ('auto', 5, 'fp32', 'cuda', 'dnce', True),
+    ('auto', 1, 'fp32', 'cuda', 'dnce', False),  # one fp32 seed: the reference algorithm
+    ('auto', 1, 'bf16', 'cpu', 'dnce', True),    # only the engine computes bf16
+    ('on', 1, 'fp32', 'cpu', 'dnce', True),
+    ('off', 5, 'bf16', 'cuda', 'cnce', False),
+])
+def test_auto_batches_where_the_engine_does_no_more_work_than_the_agents(
+        setting, seeds, precision, device, family, batched):
+    assert seed_batch.batching_pays(setting, seeds, precision, torch.device(device),
+                                    family) is batched
+
+
+def test_an_unknown_seed_batching_setting_is_refused_by_name():
+    with pytest.raises(ValueError, match="seed_batching must be 'auto', 'on' or 'off', got "
+                       "'yes'"):
+        seed_batch.batching_pays('yes', 2, 'fp32', torch.device('cpu'), 'dnce')
+    with pytest.raises(ValueError, match='seed_batching'):
+        TrainConfig(seed_batching='yes').validate()
+
+
+def test_dnce_seeds_on_a_cpu_in_fp32_update_one_by_one_exactly_as_alone(tmp_path):
+    config = TrainConfig(**{**TINY, 'seed_batching': 'auto'})
+    summary = train_seeds(config, [3, 1], tmp_path / 'both', progress=False)
+    assert not summary['batched'] and summary['runs'][1]['updates'] == 42
+    single = train(dataclasses.replace(config, seed=1), tmp_path / 'single', progress=False)
+    mine, _ = checkpoint.read(tmp_path / 'both' / 'seed_1' / 'checkpoint.safetensors')
+    reference, _ = checkpoint.read(tmp_path / 'single' / 'checkpoint.safetensors')
+    assert single['updates'] == 42 and mine.keys() == reference.keys()
+    assert all(torch.equal(mine[key], reference[key]) for key in mine)
 
 
 def test_a_batched_run_writes_each_seed_as_its_single_run(tmp_path):

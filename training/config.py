@@ -92,6 +92,11 @@ class TrainConfig:
                              'unsupported) | auto (bf16 where the GPU or CPU multiplies it '
                              'natively, else fp32).', choices=('fp32', 'bf16', 'auto'),
                              ros=False)
+    seed_batching: str = setting(
+        'auto', 'Seeds (or tasks) of one dnce train process updated in one batched call: on | '
+        'off | auto (on a GPU, in bf16, and for cnce; DNCE on a CPU in fp32 updates its seeds '
+        'one after another, which measured faster there: seed_batch.batching_pays).',
+        choices=('auto', 'on', 'off'), ros=False)
 
     @classmethod
     def from_yaml(cls, path: str | Path | None = None, **overrides) -> 'TrainConfig':

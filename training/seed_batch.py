@@ -185,6 +185,35 @@ def check_memory(config, spec, seeds: int, device: torch.device,
                       f'is available; {largest} (or lower replay_capacity)')
 
 
+def batching_pays(setting: str, seeds: int, precision: str, device: torch.device,
+                  family: str) -> bool:
+    """
+    Whether ``seeds`` agents of an algorithm ``family`` that batches update through SeedBatch.
+
+    'auto' batches in bf16 (only the engine computes it), on a GPU (one launch for K seeds;
+    the agent forms the dense product there too, so the work is the same; not measured, no
+    GPU was lent), and on a CPU in fp32 where the engine does no more work per seed than the
+    agent: cnce.
+    Not DNCE on a CPU: there the agent groups its rows by bin and computes only each row's
+    own bin of the sa encoder's last layer and of the critic product (1.53 GFLOP per update),
+    where the engine's dense masked product does 2.54 per seed. Measured on a 2-core AVX-512
+    Xeon, 1 thread (``dnce bench update``): five seeds batched did 0.76x the seed-updates/s
+    of the same five agents one after another for dnce, 1.36x for cnce. One fp32 seed is never
+    batched under 'auto': its agent's update is the reference algorithm.
+    """
+    if setting == 'off':
+        return False
+    if setting == 'on':
+        return True
+    if setting != 'auto':
+        raise ValueError(f"seed_batching must be 'auto', 'on' or 'off', got {setting!r}")
+    if precision == 'bf16':
+        return True
+    if seeds < 2:
+        return False
+    return device.type != 'cpu' or family == 'cnce'
+
+
 def unsupported_reason(config, spec) -> str | None:
     """Why the K agents of ``config`` cannot be batched (None: they can)."""
     from training import algorithms

@@ -224,8 +224,10 @@ def _engine(runs: list[_SeedRun], precision: str):
     config, spec = runs[0].config, runs[0].spec
     if seed_batch.unsupported_reason(config, spec) is not None:
         return None
-    if len(runs) == 1 and precision == 'fp32':
-        return None  # one fp32 seed: the agent's own update is the reference algorithm
+    family = runs[0].core.agent.algo.family
+    if not seed_batch.batching_pays(config.seed_batching, len(runs), precision,
+                                    runs[0].core.agent.device, family):
+        return None
     return seed_batch.SeedBatch([r.core.agent for r in runs], precision)
 
 

@@ -14,8 +14,11 @@ Seed batching (``training.seed_batch``): the batched DNCE update of K = 1 and K 
 every seed by one update, so its calls/s are the per-seed updates/s, and
 ``ratios.per_seed_speedup_k5`` divides the best of them by the single agent's fp32 DNCE
 updates/s. ``gemm_bf16`` is the bf16 rate of the update's largest GEMM shape, stacked for K
-seeds, the limit of the bf16 update. The image DNCE update (fetch_reach_image sizes: Atari CNN,
-64x64x3 states and goals) runs in fp32 and with bf16 convolutions.
+seeds, the limit of the bf16 update. ``k5_batched_<precision>_vs_one_by_one_fp32`` (and the
+``cnce_`` one) compare K seeds in one batched call with the same K single agents updated one
+after another: the figure behind ``seed_batch.batching_pays``. The image DNCE update
+(fetch_reach_image sizes: Atari CNN, 64x64x3 states and goals) runs in fp32 and with bf16
+convolutions.
 
 Run: ``python -m dnce_ros.bench.update [--threads 1]`` (prints a table, then one JSON line,
 ratios first); ``run_update_bench()`` returns the same figures as a dict.
@@ -152,7 +155,7 @@ def run_update_bench(batch_size: int = 256, seconds: float = 1.0, rounds: int = 
 
 
 class _Batched:
-    """K seeds' DNCE agents updated by one ``SeedBatch`` (one call: one update per seed)."""
+    """K seeds' agents updated by one ``SeedBatch`` (one call: one update per seed)."""
 
     def __init__(self, spec, config, device, seeds: int, precision: str):
         agents = []
@@ -189,6 +192,9 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
         for precision in precisions:
             runners[f'dnce_k{k}_{precision}'] = _Batched(spec, _config('dnce', batch_size), dev,
                                                          k, precision)
+    if 'cnce' in names:  # the other family the engine batches
+        runners[f'cnce_k{seeds}_fp32'] = _Batched(spec, _config('cnce', batch_size), dev,
+                                                  seeds, 'fp32')
     if 'dnce_tc' in names:  # what `dnce train --algo dnce_tc` runs
         for precision in precisions:
             runners[f'dnce_tc_k1_{precision}'] = _Batched(spec, _config('dnce_tc', batch_size),
@@ -260,6 +266,14 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
     ratios[f'k{seeds}_bf16_vs_fp32'] = (batched['bf16'] / batched['fp32'] if bf16
                                         else float('nan'))
     ratios['k1_engine_vs_agent'] = updates['dnce_k1_fp32'] / updates['dnce']
+    # The choice of seed_batch.batching_pays: K seeds in one batched call against the same K
+    # agents updated one after another (seed-updates per second, > 1: batching wins).
+    for p in precisions:
+        ratios[f'k{seeds}_batched_{p}_vs_one_by_one_fp32'] = (
+            seeds * updates[f'dnce_k{seeds}_{p}'] / updates['dnce'])
+    if f'cnce_k{seeds}_fp32' in updates:
+        ratios[f'cnce_k{seeds}_batched_fp32_vs_one_by_one_fp32'] = (
+            seeds * updates[f'cnce_k{seeds}_fp32'] / updates['cnce'])
     if 'dnce_tc' in updates:
         tc_best = max(precisions, key=lambda p: updates[f'dnce_tc_k1_{p}'])
         ratios['tc_engine_vs_agent'] = updates[f'dnce_tc_k1_{tc_best}'] / updates['dnce_tc']
