@@ -246,3 +246,31 @@ def test_ray_runs_the_same_grid_as_a_local_run(tmp_path, monkeypatch):
     assert table(local) == table(remote) and not remote['incomplete']
     summary = json.loads((tmp_path / 'ray' / 'tiny_prop2' / 'grid.json').read_text())
     assert summary['experiment'] == 'tiny_prop2'
+
+
+def test_success_figure_plots_each_cell_against_env_steps_and_wall_clock(tmp_path,
+                                                                         monkeypatch):
+    import matplotlib
+    matplotlib.use('Agg')
+    from matplotlib import pyplot as plt
+    kept = []
+    monkeypatch.setattr(plt, 'close', kept.append)
+    exp = experiments.get('fig6')
+    cell = exp.cells[0]
+    runs = []
+    for seed, wall in ((0, (60.0, 180.0)), (1, (120.0, 300.0))):
+        run = tmp_path / f'seed{seed}'
+        run.mkdir()
+        with open(run / 'progress.csv', 'w', newline='') as f:
+            writer = csv.writer(f)
+            writer.writerow(['env_steps', 'wall_s', 'eval_success'])
+            writer.writerows([[5000, wall[0], 0.2 * seed], [10000, wall[1], 0.5]])
+        runs.append({'run': str(run)})
+    paths = experiments.figures_success(exp, tmp_path, {cell: runs}, tmp_path, 10000)
+    assert paths == [str(tmp_path / 'fig6.png')] and (tmp_path / 'fig6.png').exists()
+    steps_ax, wall_ax = kept[0].axes[0], kept[0].axes[1]
+    for ax, x in ((steps_ax, [5000, 10000]), (wall_ax, [1.5, 4.0])):  # minutes, mean of seeds
+        line = ax.get_lines()[0]
+        np.testing.assert_allclose(line.get_xdata(), x)
+        np.testing.assert_allclose(line.get_ydata(), [0.1, 0.5])
+    assert 'wall-clock' in wall_ax.get_xlabel()

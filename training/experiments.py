@@ -1004,29 +1004,38 @@ def _curves(runs, key='eval_success'):
 
 
 def figures_success(exp, out, records, root, steps) -> list[str]:
-    """Plot learning curves (Figs. 3, 4, 10 form): success vs env steps, mean and 95 % CI."""
+    """
+    Plot learning curves (Figs. 3, 4, 10 form): success vs env steps, mean and 95 % CI.
+
+    A second row puts the same success against training wall-clock (each run's mean
+    ``wall_s`` at the evaluation), what a user choosing between algorithms also pays.
+    """
     plt = _pyplot()
     panels = list(dict.fromkeys((c.task, c.variant) for c in records))
-    fig, axes = plt.subplots(1, max(len(panels), 1), figsize=(6 * max(len(panels), 1), 4),
-                             squeeze=False)
+    columns = max(len(panels), 1)
+    fig, axes = plt.subplots(2, columns, figsize=(6 * columns, 7.5), squeeze=False)
     for cell, runs in records.items():
         x, mean, half = _curves(runs)
         if not x:
             continue
-        ax = axes[0][panels.index((cell.task, cell.variant))]
+        wall = np.array(_curves(runs, 'wall_s')[1]) / 60.0
+        column = panels.index((cell.task, cell.variant))
         mean, half = np.array(mean), np.array(half)
         changed = ','.join(f'{k}={v}' for k, v in cell.overrides
                            if k not in REDUCED and k not in TOY)
-        ax.plot(x, mean, label=f'{cell.algo}{" " + changed if changed else ""} '
-                f'({len(runs)} seeds)')
-        ax.fill_between(x, mean - half, mean + half, alpha=0.2)
-    for ax, (task, variant) in zip(axes[0], panels):
-        ax.set_xlabel('environment steps')
-        ax.set_ylabel('success rate')
-        ax.set_ylim(-0.02, 1.02)
+        label = f'{cell.algo}{" " + changed if changed else ""} ({len(runs)} seeds)'
+        for ax, along in zip(axes[:, column], (np.array(x), wall)):
+            ax.plot(along, mean, label=label)
+            ax.fill_between(along, mean - half, mean + half, alpha=0.2)
+    for column, (task, variant) in enumerate(panels):
         label = ','.join(f'{k}={v}' for k, v in variant)
-        ax.set_title(f'{exp.name}: {task}{" " + label if label else ""}')
-        ax.legend(fontsize=7)
+        for ax, xlabel in zip(axes[:, column], ('environment steps',
+                                                'training wall-clock [min] (mean over seeds)')):
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel('success rate')
+            ax.set_ylim(-0.02, 1.02)
+            ax.set_title(f'{exp.name}: {task}{" " + label if label else ""}')
+            ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / f'{exp.name}.png', dpi=100)
     plt.close(fig)
