@@ -47,12 +47,15 @@ def _batches(agent, replay, seed, count=3):
 
 
 @pytest.mark.parametrize('algo', ['dnce', 'cnce', 'dnce_tc', 'dnce_tc1'])
-def test_seed_k_of_a_batched_update_equals_seed_k_alone(algo):
+@pytest.mark.parametrize('grouped', [True, False], ids=['grouped_by_bin', 'dense_as_on_gpu'])
+def test_seed_k_of_a_batched_update_equals_seed_k_alone(algo, grouped):
     replay = _replay()
     alone = [_agent(s, algo) for s in SEEDS]
     together = [_agent(s, algo) for s in SEEDS]
     batches = [_batches(a, replay, s) for a, s in zip(alone, SEEDS)]
     engine = SeedBatch(together, 'fp32')
+    assert engine.grouped  # on a CPU; a GPU takes the dense masked product
+    engine.grouped = grouped
     for step in range(3):
         expected = [a.update(b[step]) for a, b in zip(alone, batches)]
         got = engine.update([b[step] for b in batches])

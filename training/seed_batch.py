@@ -10,11 +10,14 @@ seeds update in lockstep (the same step count).
 
 Kernels: the sa- and g-encoders of all K critics are one stacked MLP over 2K members (the
 g-encoder's input zero-padded to the sa-encoder's width), so each critic layer is a single
-batched GEMM; the DNCE critic loss uses the dense own-bin product (one (B, h*d) x (h*d, B) GEMM
-per seed) instead of the single agent's per-bin-group GEMMs, and the actor's mean and log-std
-heads are one GEMM. ``precision='bf16'`` runs those GEMMs in bfloat16 (AMX on CPUs that have
-it, tensor cores on CUDA) from the fp32 master weights, and keeps the losses, softplus and
-log-sum-exp terms, gradients and Adam in fp32.
+batched GEMM except the sa-encoders' last layer under the DNCE loss: on a CPU, as the single
+agent, each seed's rows are grouped by bin and only their own bin's outputs and products with
+the goals are computed (K * h small GEMMs, ~1/h of the dense work there); on a GPU the dense
+own-bin product (one (B, h*d) x (h*d, B) GEMM per seed). The actor's mean and log-std heads
+are one GEMM. Whether K seeds should batch at all is ``batching_pays``. ``precision='bf16'``
+runs those GEMMs in bfloat16 (AMX on CPUs that have it, tensor cores on CUDA) from the fp32
+master weights, and keeps the losses, softplus and log-sum-exp terms, gradients and Adam in
+fp32.
 
 Supported: the DNCE family (with or without temporal consistency) and contrastive NCE on state
 tasks (``unsupported_reason``); other algorithms train their seeds one after another.
@@ -191,14 +194,12 @@ def batching_pays(setting: str, seeds: int, precision: str, device: torch.device
     Whether ``seeds`` agents of an algorithm ``family`` that batches update through SeedBatch.
 
     'auto' batches in bf16 (only the engine computes it), on a GPU (one launch for K seeds;
-    the agent forms the dense product there too, so the work is the same; not measured, no
-    GPU was lent), and on a CPU in fp32 where the engine does no more work per seed than the
-    agent: cnce.
-    Not DNCE on a CPU: there the agent groups its rows by bin and computes only each row's
-    own bin of the sa encoder's last layer and of the critic product (1.53 GFLOP per update),
-    where the engine's dense masked product does 2.54 per seed. Measured on a 2-core AVX-512
-    Xeon, 1 thread (``dnce bench update``): five seeds batched did 0.76x the seed-updates/s
-    of the same five agents one after another for dnce, 1.36x for cnce. One fp32 seed is never
+    not measured, no GPU was lent), and for cnce on a CPU in fp32, where five seeds batched
+    did 1.33x the seed-updates/s of the same five agents one after another (``dnce bench
+    update``, 2-core AVX-512 Xeon, one thread: ``cnce_k5_batched_fp32_vs_one_by_one_fp32``).
+    Not DNCE there: its batched update, grouped by bin as the agent's, only breaks even
+    (1.02x; 0.76x with the dense masked product, which does 1.66x the agent's work), so its
+    seeds update one by one and equal their single runs bit for bit. One fp32 seed is never
     batched under 'auto': its agent's update is the reference algorithm.
     """
     if setting == 'off':
@@ -254,6 +255,8 @@ class SeedBatch:
         if reason:
             raise ValueError(reason)
         self.family, self.consistency = first.algo.family, first.algo.consistency
+        # As the agent: rows grouped by bin on a CPU, where h small GEMMs beat the dense one.
+        self.grouped = self.device.type == 'cpu'
         self.dtype = _DTYPES[resolve_precision(precision, self.device)]
         self.precision = 'bf16' if self.dtype == torch.bfloat16 else 'fp32'
         self.placements: dict[torch.nn.Parameter, _Placement] = {}
@@ -427,6 +430,52 @@ class SeedBatch:
                                                    bins.flatten(), steps.flatten(), cfg.gamma)
         return losses.temporal_consistency_loss(own_logits, target.view(k, -1), valid)
 
+    def _own_bin_dense(self, critic_in, bins):
+        """Each seed's own-bin logits (K, B, B) and goal representations, one GEMM per seed."""
+        k, cfg = self.k, self.config
+        out = self._mlp(critic_in, self.critic_layers)
+        sa, g = out[:k], out[k:]
+        # Row i's own bin of its sa representation, put back at that bin's place in an
+        # otherwise zero row: its product with every goal's h*d representation is then
+        # logits[i, j, H_i] (Alg. 2), one GEMM per seed, no B x B x h tensor.
+        sa = sa.unflatten(-1, (cfg.bins, cfg.repr_dim))
+        index = bins[..., None, None].expand(-1, -1, 1, cfg.repr_dim)
+        own = sa.gather(2, index)
+        masked = torch.zeros_like(sa).scatter(2, index, own)
+        return torch.bmm(masked.flatten(2), g.transpose(1, 2)).float(), g
+
+    def _own_bin_grouped(self, critic_in, bins):
+        """
+        ``_own_bin_dense`` with each seed's rows grouped by bin, as the agent does on a CPU.
+
+        ``DistributionalCritic.own_bin_forward``: per bin, only that bin's repr_dim outputs of
+        the sa encoder's last layer for the rows labelled with it, and their products with
+        every goal's same bin: ~1/h of the dense work there, in K * h small GEMMs.
+        """
+        k, cfg = self.k, self.config
+        hidden = F.relu(self._mlp(critic_in, self.critic_layers[:-1]))
+        weight, bias = self.critic_layers[-1]
+        # split/unbind, not indexing: an index's backward zero-fills a full-size gradient
+        # per piece, theirs is one cat or stack.
+        (sa_weight, g_weight), (sa_bias, g_bias) = weight.split(k), bias.split(k)
+        sa_hidden, g_hidden = hidden.split(k)
+        g = torch.baddbmm(g_bias.to(self.dtype)[:, None, :], g_hidden,
+                          g_weight.to(self.dtype).transpose(1, 2))
+        goals = g.unflatten(-1, (cfg.bins, cfg.repr_dim))
+        out = []
+        for features, w, b, own_goals, own_bins in zip(
+                sa_hidden.unbind(0), sa_weight.unbind(0), sa_bias.unbind(0), goals.unbind(0),
+                bins.unbind(0)):
+            order = torch.argsort(own_bins, stable=True)
+            counts = torch.bincount(own_bins, minlength=cfg.bins).tolist()
+            weights = w.to(self.dtype).split(cfg.repr_dim)
+            biases = b.to(self.dtype).split(cfg.repr_dim)
+            per_bin = own_goals.unbind(1)
+            blocks = [F.linear(rows, weights[t], biases[t]) @ per_bin[t].T
+                      for t, rows in enumerate(features[order].split(counts)) if len(rows)]
+            out.append(torch.cat(blocks)[torch.argsort(order)])
+        return torch.stack(out).float(), g
+
     # -- one update ------------------------------------------------------------------------
     def update(self, batches: list[dict]) -> list[dict[str, float]]:
         """One critic and one actor step for every seed on its own batch; metrics per seed."""
@@ -438,24 +487,18 @@ class SeedBatch:
 
         # Critic: both encoders of every seed in one stacked MLP.
         sa_in = torch.cat([b['state'], b['action']], dim=-1)
-        out = self._mlp(torch.cat([self._pad(sa_in), self._pad(b['goal'])]), self.critic_layers)
-        sa, g = out[:k], out[k:]
+        critic_in = torch.cat([self._pad(sa_in), self._pad(b['goal'])])
         if self.family == 'dnce':
-            # Row i's own bin of its sa representation, put back at that bin's place in an
-            # otherwise zero row: its product with every goal's h*d representation is then
-            # logits[i, j, H_i] (Alg. 2), one GEMM per seed, no B x B x h tensor.
             bins = quantities.bin_of_offset(b['offset'], cfg.bins)
-            sa = sa.unflatten(-1, (cfg.bins, cfg.repr_dim))
-            index = bins[..., None, None].expand(-1, -1, 1, cfg.repr_dim)
-            own = sa.gather(2, index)
-            masked = torch.zeros_like(sa).scatter(2, index, own)
-            logits = torch.bmm(masked.flatten(2), g.transpose(1, 2)).float()
+            own_bin = self._own_bin_grouped if self.grouped else self._own_bin_dense
+            logits, g = own_bin(critic_in, bins)
             critic_loss = losses.dnce_critic_loss(logits)
             if self.consistency:
                 consistency = self._consistency(b, bins, logits.diagonal(dim1=1, dim2=2), g)
                 critic_loss = critic_loss + cfg.consistency_weight * consistency
         else:
-            logits = torch.bmm(sa, g.transpose(1, 2)).float()
+            out = self._mlp(critic_in, self.critic_layers)
+            logits = torch.bmm(out[:k], out[k:].transpose(1, 2)).float()
             critic_loss = losses.cnce_critic_loss(logits)
         accuracy = (logits.detach().argmax(-1) == rows).float().mean(-1)
         self.critic_optimizer.zero_grad(set_to_none=True)
