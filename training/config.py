@@ -95,7 +95,8 @@ class TrainConfig:
     seed_batching: str = setting(
         'auto', 'Seeds (or tasks) of one dnce train process updated in one batched call: on | '
         'off | auto (on a GPU, in bf16, and for cnce; DNCE on a CPU in fp32 updates its seeds '
-        'one after another, which measured faster there: seed_batch.batching_pays).',
+        'one after another, as fast there and exactly its single runs: '
+        'seed_batch.batching_pays).',
         choices=('auto', 'on', 'off'), ros=False)
 
     @classmethod
