@@ -185,3 +185,28 @@ def test_demo_of_a_task_that_ships_no_checkpoint_names_the_command_that_trains_o
 def test_demo_with_an_unwritable_record_path_stops_before_starting_anything(capsys):
     assert dnce_main(['demo', '--record', '/nonexistent/dir/run.gif']) == 2
     assert 'directory /nonexistent/dir does not exist' in capsys.readouterr().err
+
+
+def test_a_demo_that_timed_no_action_reports_no_latency_instead_of_failing(capsys):
+    from dnce_ros.orchestration.demo import print_report, summarize
+    onset = {'goal': [0.0, 0.7, 0.05], 'success': True, 'steps': 1, 'reason': 'success',
+             'final_distance': 0.046}
+    report = summarize('sawyer_bin', 1, [onset], [], {'policy_node': 0, 'sim_bridge': 0})
+    assert (report['success_rate'], report['mean_steps_to_goal'], report['actions']) == (
+        1.0, 1.0, 0)
+    assert report['latency_p50_us'] is None and report['latency_p99_us'] is None
+    print_report(report)
+    assert 'no action timed' in capsys.readouterr().out
+    timed = summarize('sawyer_bin', 1, [onset], [1000, 3000], {})
+    assert (timed['latency_p50_us'], timed['actions']) == (2.0, 2)
+
+
+@pytest.mark.dds
+def test_a_demo_whose_goal_is_met_at_onset_exits_cleanly():
+    # sawyer_bin's goal for demo seed 17 lies within the success radius of the block as the
+    # sim resets it, so the episode ends at the first observation, usually before any action.
+    proc = subprocess.run([sys.executable, '-m', 'dnce_ros.cli.main', 'demo', '--task',
+                           'sawyer_bin', '--goals', '1', '--seed', '17'],
+                          env=ros_environment(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert 'success rate 1.00 over 1 goals' in proc.stdout

@@ -129,14 +129,26 @@ def run_demo(task: str = 'fetch_reach', goals: int = 20, checkpoint: str = '', s
             client.destroy_node()
             rclpy.try_shutdown()
         codes = group.stop()
-    latency_us = np.array(client.latencies_ns) / 1e3
+    return summarize(task, goals, results, client.latencies_ns, codes)
+
+
+def summarize(task: str, goals: int, results: list[dict], latencies_ns, codes: dict) -> dict:
+    """
+    The demo's figures from its per-goal results and the timed actions.
+
+    Goals met at onset end their episode before any action, so a run can time no action
+    at all: its latencies are then None, not a percentile of nothing.
+    """
+    latency_us = np.asarray(latencies_ns, dtype=np.float64) / 1e3
     reached = [r['steps'] for r in results if r['success']]
+
+    def percentile(q):
+        return float(np.percentile(latency_us, q)) if latency_us.size else None
     return {
         'task': task, 'goals': goals,
         'success_rate': float(np.mean([r['success'] for r in results])),
         'mean_steps_to_goal': float(np.mean(reached)) if reached else float('nan'),
-        'latency_p50_us': float(np.percentile(latency_us, 50)),
-        'latency_p99_us': float(np.percentile(latency_us, 99)),
+        'latency_p50_us': percentile(50), 'latency_p99_us': percentile(99),
         'actions': int(latency_us.size), 'exit_codes': codes, 'results': results,
     }
 
@@ -148,11 +160,13 @@ def print_report(report: dict) -> None:
         x, y, z = r['goal']
         print(f'{i:>4}  {x:7.3f} {y:7.3f} {z:7.3f}  {r["reason"]:>10}  {r["steps"]:>5}  '
               f'{r["final_distance"]:8.3f}')
+    latency = ('no action timed (every goal was met before the first)'
+               if report['latency_p50_us'] is None else
+               f'action latency p50 {report["latency_p50_us"]:.0f} us, p99 '
+               f'{report["latency_p99_us"]:.0f} us ({report["actions"]} actions)')
     print(f'\n{report["task"]}: success rate {report["success_rate"]:.2f} over '
           f'{report["goals"]} goals sent through ROS; mean steps to goal '
-          f'{report["mean_steps_to_goal"]:.1f}; action latency p50 '
-          f'{report["latency_p50_us"]:.0f} us, p99 {report["latency_p99_us"]:.0f} us '
-          f'({report["actions"]} actions)')
+          f'{report["mean_steps_to_goal"]:.1f}; {latency}')
 
 
-__all__ = ['ChildDied', 'DemoClient', 'run_demo', 'run_goals', 'print_report']
+__all__ = ['ChildDied', 'DemoClient', 'run_demo', 'run_goals', 'print_report', 'summarize']
