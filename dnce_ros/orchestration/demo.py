@@ -134,7 +134,7 @@ def run_demo(task: str = 'fetch_reach', goals: int = 20, checkpoint: str = '', s
 
 def summarize(task: str, goals: int, results: list[dict], latencies_ns, codes: dict) -> dict:
     """
-    The demo's figures from its per-goal results and the timed actions.
+    Compute the demo's figures from its per-goal results and the timed actions.
 
     Goals met at onset end their episode before any action, so a run can time no action
     at all: its latencies are then None, not a percentile of nothing.
