@@ -124,21 +124,28 @@ class DistributionalCritic(nn.Module):
         if not (features.device.type == 'cpu' if grouped is None else grouped):
             sa_repr = head(features).view(-1, self.bins, self.repr_dim)
             return self.own_bin_logits(sa_repr, g_repr, bins), g_repr
-        order = torch.argsort(bins, stable=True)
-        counts = torch.bincount(bins, minlength=self.bins).tolist()
-        # split/unbind (not indexing in the loop) so the backward is one cat, not h scatters.
-        weights = head.weight.split(self.repr_dim)
-        biases = head.bias.split(self.repr_dim)
-        goals = g_repr.unbind(1)
-        blocks = []
-        for k, rows in enumerate(features[order].split(counts)):
-            if len(rows):
-                own = F.linear(rows, weights[k], biases[k])  # (n_k, d): bin k of these rows
-                blocks.append(own @ goals[k].T)              # (n_k, B)
-        return torch.cat(blocks)[torch.argsort(order)], g_repr
+        return own_bin_grouped(features, head.weight, head.bias, g_repr, bins), g_repr
 
     def forward(self, state, action, goal):
         return self.pairwise_logits(*self.encode(state, action, goal))
+
+
+def own_bin_grouped(features, weight, bias, g_repr, bins):
+    """
+    Own-bin logits (B, B) from the sa encoder's last-layer input, rows grouped by bin.
+
+    ``weight``/``bias`` are that last layer's (h*d, in) and (h*d,); ``g_repr`` is (B, h, d).
+    Per bin k, only bin k's d outputs for the rows labelled k, times every goal's bin k.
+    """
+    repr_dim = g_repr.shape[-1]
+    order = torch.argsort(bins, stable=True)
+    counts = torch.bincount(bins, minlength=g_repr.shape[1]).tolist()
+    # split/unbind (not indexing in the loop) so the backward is one cat, not h scatters.
+    weights, biases = weight.split(repr_dim), bias.split(repr_dim)
+    goals = g_repr.unbind(1)
+    blocks = [F.linear(rows, weights[k], biases[k]) @ goals[k].T  # (n_k, B)
+              for k, rows in enumerate(features[order].split(counts)) if len(rows)]
+    return torch.cat(blocks)[torch.argsort(order)]
 
 
 class TwinCritic(nn.Module):

@@ -32,7 +32,7 @@ from torch.nn import functional as F
 
 from sim_bridge import tasks
 from training import losses, quantities
-from training.networks import LOG_STD_MAX, LOG_STD_MIN, squashed_gaussian
+from training.networks import LOG_STD_MAX, LOG_STD_MIN, own_bin_grouped, squashed_gaussian
 
 PRECISIONS = ('fp32', 'bf16', 'auto')
 _DTYPES = {'fp32': torch.float32, 'bf16': torch.bfloat16}
@@ -462,18 +462,10 @@ class SeedBatch:
         g = torch.baddbmm(g_bias.to(self.dtype)[:, None, :], g_hidden,
                           g_weight.to(self.dtype).transpose(1, 2))
         goals = g.unflatten(-1, (cfg.bins, cfg.repr_dim))
-        out = []
-        for features, w, b, own_goals, own_bins in zip(
-                sa_hidden.unbind(0), sa_weight.unbind(0), sa_bias.unbind(0), goals.unbind(0),
-                bins.unbind(0)):
-            order = torch.argsort(own_bins, stable=True)
-            counts = torch.bincount(own_bins, minlength=cfg.bins).tolist()
-            weights = w.to(self.dtype).split(cfg.repr_dim)
-            biases = b.to(self.dtype).split(cfg.repr_dim)
-            per_bin = own_goals.unbind(1)
-            blocks = [F.linear(rows, weights[t], biases[t]) @ per_bin[t].T
-                      for t, rows in enumerate(features[order].split(counts)) if len(rows)]
-            out.append(torch.cat(blocks)[torch.argsort(order)])
+        out = [own_bin_grouped(features, w.to(self.dtype), b.to(self.dtype), own_goals, own_bins)
+               for features, w, b, own_goals, own_bins in zip(
+                   sa_hidden.unbind(0), sa_weight.unbind(0), sa_bias.unbind(0),
+                   goals.unbind(0), bins.unbind(0))]
         return torch.stack(out).float(), g
 
     # -- one update ------------------------------------------------------------------------
