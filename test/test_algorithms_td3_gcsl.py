@@ -10,7 +10,7 @@ import torch
 
 from dnce_ros.control.policy import NumpyActor, load_actor
 from sim_bridge.tasks import get_spec
-from training import checkpoint, seed_batch
+from training import checkpoint, engine_checks
 from training.agent import Agent
 from training.config import TrainConfig
 from training.evaluation import evaluate
@@ -296,7 +296,7 @@ def test_dnce_train_and_eval_on_the_command_line(tmp_path):
 
 @pytest.mark.parametrize('algo', ['td3_her', 'gcsl'])
 def test_seed_batching_names_why_it_does_not_batch_them(algo):
-    reason = seed_batch.unsupported_reason(small_config(algo), SPEC)
+    reason = engine_checks.unsupported_reason(small_config(algo), SPEC)
     assert reason is not None and algo in reason and 'batched: dnce, dnce_tc' in reason
 
 

@@ -1,16 +1,22 @@
 """Checkpoint format version and provenance: what is written, and what is refused and why."""
 import dataclasses
 import json
+import shutil
+from pathlib import Path
 
 import pytest
+import torch
 from safetensors.numpy import save_file
 
 from dnce_ros.control.policy import default_checkpoint, load_actor
 from sim_bridge.tasks import get_spec
 from training import checkpoint
+from training.config import TrainConfig
 from training.networks import TanhGaussianActor
+from training.trainer import train
 
 SPEC = get_spec('fetch_reach')
+DATA = Path(__file__).parent / 'data'
 
 
 def _save_actor(path, task='fetch_reach'):
@@ -78,3 +84,30 @@ def test_another_task_is_refused_by_name_with_the_command_that_trains_one(tmp_pa
     with pytest.raises(checkpoint.CheckpointError,
                        match="trained on task 'fetch_push'.*dnce train --task fetch_reach"):
         load_actor(tmp_path / 'push.safetensors', SPEC)
+
+
+@pytest.mark.parametrize('run', ['landed_main_dnce_tc', 'landed_main_cnce'])
+def test_a_checkpoint_of_the_two_copy_update_resumes_as_it_did_there(tmp_path, run):
+    """
+    Resume a checkpoint written before the update was written once, as that code did.
+
+    Commit 1357421 (the update still in agent.py and seed_batch.py) wrote it at 240 env
+    steps, with its replay; ``resumed_to_360`` is what that commit's resume to 360 wrote.
+
+    The engine loads the networks and Adam moments, and 162 updates later lands on that
+    commit's weights up to float rounding (fused vs unfused Adam, another summation order).
+    """
+    shutil.copytree(DATA / run, tmp_path / 'run')
+    meta_config = checkpoint.read(tmp_path / 'run' / 'checkpoint.safetensors')[1]['config']
+    config = TrainConfig(**{**meta_config, 'total_env_steps': 360})
+    train(config, tmp_path / 'run', resume=True, progress=False)
+    mine = checkpoint.read(tmp_path / 'run' / 'checkpoint.safetensors')[0]
+    theirs = checkpoint.read(DATA / run / 'resumed_to_360.safetensors')[0]
+    assert mine.keys() == theirs.keys()
+    moved = 0.0
+    for key in theirs:
+        torch.testing.assert_close(mine[key], theirs[key], rtol=1e-5, atol=1e-6, msg=key)
+        if key.startswith('critic.'):
+            before = checkpoint.read(DATA / run / 'checkpoint.safetensors')[0][key]
+            moved = max(moved, (theirs[key] - before).abs().max().item())
+    assert moved > 1e-2  # the tolerance is far below what the 162 updates changed

@@ -205,7 +205,7 @@ def test_a_cells_seeds_train_in_one_process_each_as_its_own_run(
     for seed in (0, 1):
         summary = json.loads((experiments.run_dir(tmp_path, exp.cells[1], seed, 100)
                               / 'summary.json').read_text())
-        # On a CPU in fp32 the dnce agents update one by one (seed_batch.batching_pays).
+        # On a CPU in fp32 the dnce agents update one by one (engine_checks.batching_pays).
         assert (summary['seed'], summary['env_steps'], summary['batched']) == (seed, 100, False)
 
 

@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from sim_bridge.tasks import get_spec
-from training import checkpoint, seed_batch
+from training import checkpoint, engine_checks
 from training.agent import Agent
 from training.config import TrainConfig
-from training.seed_batch import SeedBatch
+from training.engine import Engine
 from training.trainer import train, train_seeds, train_tasks
 
 SPEC = get_spec('fetch_reach')
@@ -53,16 +53,15 @@ def test_seed_k_of_a_batched_update_equals_seed_k_alone(algo, grouped):
     alone = [_agent(s, algo) for s in SEEDS]
     together = [_agent(s, algo) for s in SEEDS]
     batches = [_batches(a, replay, s) for a, s in zip(alone, SEEDS)]
-    engine = SeedBatch(together, 'fp32')
-    assert engine.grouped  # on a CPU; a GPU takes the dense masked product
-    engine.grouped = grouped
+    engine = Engine(together, 'fp32', own_bin='grouped' if grouped else 'dense')
+    assert alone[0].engine is None and engine.k == 3
     for step in range(3):
         expected = [a.update(b[step]) for a, b in zip(alone, batches)]
         got = engine.update([b[step] for b in batches])
         if algo.startswith('dnce_tc'):
             assert all(m['consistency_loss'] > 0 for m in got)
         for mine, reference in zip(got, expected):
-            assert mine.keys() <= reference.keys()
+            assert mine.keys() == reference.keys()
             for key in mine:
                 assert mine[key] == pytest.approx(reference[key], rel=1e-4, abs=1e-6), key
     for a, b in zip(alone, together):
@@ -77,7 +76,7 @@ def test_seed_k_of_a_batched_update_equals_seed_k_alone(algo, grouped):
     assert not torch.equal(together[0].actor.mean.weight, together[1].actor.mean.weight)
     engine.export_optimizer_state()
     for a, b in zip(alone, together):
-        mine, reference = (x.critic_optimizer.state_dict()['state'] for x in (b, a))
+        mine, reference = (x.optimizers()['critic'].state_dict()['state'] for x in (b, a))
         assert mine.keys() == reference.keys()
         for index in mine:
             assert float(mine[index]['step']) == float(reference[index]['step']) == 3
@@ -85,7 +84,7 @@ def test_seed_k_of_a_batched_update_equals_seed_k_alone(algo, grouped):
                                        rtol=1e-4, atol=1e-7)
 
 
-@pytest.mark.skipif(not seed_batch.bf16_supported(torch.device('cpu')),
+@pytest.mark.skipif(not engine_checks.bf16_supported(torch.device('cpu')),
                     reason='this CPU has no native bf16')
 def test_bf16_keeps_fp32_master_weights_and_tracks_fp32():
     replay = _replay()
@@ -94,7 +93,7 @@ def test_bf16_keeps_fp32_master_weights_and_tracks_fp32():
     initial = [{name: {k: v.clone() for k, v in getattr(a, name).state_dict().items()}
                 for name in ('actor', 'critic')} for a in fp32]
     batches = [_batches(a, replay, s, count=5) for a, s in zip(fp32, SEEDS)]
-    engines = SeedBatch(fp32, 'fp32'), SeedBatch(bf16, 'bf16')
+    engines = Engine(fp32, 'fp32'), Engine(bf16, 'bf16')
     assert engines[1].precision == 'bf16'
     for step in range(5):
         exact, mixed = (e.update([b[step] for b in batches]) for e in engines)
@@ -113,31 +112,31 @@ def test_bf16_keeps_fp32_master_weights_and_tracks_fp32():
 
 
 def test_bf16_without_support_falls_back_to_fp32_with_one_warning(monkeypatch):
-    monkeypatch.setattr(seed_batch, '_warned_bf16', False)
+    monkeypatch.setattr(engine_checks, '_warned_bf16', False)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
         for _ in range(3):
-            got = seed_batch.resolve_precision('bf16', torch.device('cpu'),
-                                               supported=lambda device: False)
+            got = engine_checks.resolve_precision('bf16', torch.device('cpu'),
+                                                  supported=lambda device: False)
             assert got == 'fp32'
     messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
     assert len(messages) == 1 and 'training in fp32 instead' in messages[0]
     with pytest.raises(ValueError, match='precision must be one of fp32, bf16'):
-        seed_batch.resolve_precision('fp16', torch.device('cpu'))
+        engine_checks.resolve_precision('fp16', torch.device('cpu'))
 
 
 def test_auto_precision_takes_bf16_only_where_it_is_native(monkeypatch):
-    monkeypatch.setattr(seed_batch, '_warned_bf16', False)
+    monkeypatch.setattr(engine_checks, '_warned_bf16', False)
     cpu = torch.device('cpu')
     with warnings.catch_warnings():
         warnings.simplefilter('error')   # choosing is not falling back: no warning
-        assert seed_batch.resolve_precision('auto', cpu, native=lambda device: True) == 'bf16'
-        assert seed_batch.resolve_precision('auto', cpu, native=lambda device: False) == 'fp32'
+        assert engine_checks.resolve_precision('auto', cpu, native=lambda device: True) == 'bf16'
+        assert engine_checks.resolve_precision('auto', cpu, native=lambda device: False) == 'fp32'
     # An explicit bf16 is honoured where it can be computed, native or not.
-    assert seed_batch.resolve_precision('bf16', cpu, supported=lambda device: True,
-                                        native=lambda device: False) == 'bf16'
+    assert engine_checks.resolve_precision('bf16', cpu, supported=lambda device: True,
+                                           native=lambda device: False) == 'bf16'
     # Native implies computable: the CPU check never claims what oneDNN cannot do.
-    assert not seed_batch.bf16_native(cpu) or seed_batch.bf16_supported(cpu)
+    assert not engine_checks.bf16_native(cpu) or engine_checks.bf16_supported(cpu)
     assert TrainConfig(precision='auto').validate() is None
 
 
@@ -154,12 +153,12 @@ def test_duplicate_seeds_are_refused(tmp_path):
 def test_too_many_seeds_for_memory_are_refused_with_the_largest_that_fits():
     config = TrainConfig(task='fetch_reach_image', replay_capacity=1_000_000)
     spec = get_spec(config.task)
-    each = sum(seed_batch.seed_memory(config, spec).values())
+    each = sum(engine_checks.seed_memory(config, spec).values())
     with pytest.raises(MemoryError, match='the largest number of seeds that fits is 2'):
-        seed_batch.check_memory(config, spec, 5, torch.device('cpu'), available=2 * each + 1)
-    seed_batch.check_memory(config, spec, 2, torch.device('cpu'), available=2 * each + 1)
+        engine_checks.check_memory(config, spec, 5, torch.device('cpu'), available=2 * each + 1)
+    engine_checks.check_memory(config, spec, 2, torch.device('cpu'), available=2 * each + 1)
     with pytest.raises(MemoryError, match='not even one seed fits'):
-        seed_batch.check_memory(config, spec, 1, torch.device('cpu'), available=each // 2)
+        engine_checks.check_memory(config, spec, 1, torch.device('cpu'), available=each // 2)
     # 1e6 images of 64x64x3 are 12 GiB a seed: five do not fit in this machine's 24 GiB.
     assert each > 12 * 2 ** 30
 
@@ -181,14 +180,14 @@ TINY = dict(task='fetch_reach', total_env_steps=240, min_replay=200, eval_every=
 ])
 def test_auto_batches_where_the_engine_does_no_more_work_than_the_agents(
         setting, seeds, precision, device, family, batched):
-    assert seed_batch.batching_pays(setting, seeds, precision, torch.device(device),
-                                    family) is batched
+    assert engine_checks.batching_pays(setting, seeds, precision, torch.device(device),
+                                       family) is batched
 
 
 def test_an_unknown_seed_batching_setting_is_refused_by_name():
     with pytest.raises(ValueError, match="seed_batching must be 'auto', 'on' or 'off', got "
                        "'yes'"):
-        seed_batch.batching_pays('yes', 2, 'fp32', torch.device('cpu'), 'dnce')
+        engine_checks.batching_pays('yes', 2, 'fp32', torch.device('cpu'), 'dnce')
     with pytest.raises(ValueError, match='seed_batching'):
         TrainConfig(seed_batching='yes').validate()
 
@@ -259,7 +258,7 @@ def test_tasks_of_other_shapes_are_refused_by_what_differs(tmp_path):
     assert not (tmp_path / 'run').exists()
 
 
-@pytest.mark.skipif(not seed_batch.bf16_supported(torch.device('cpu')),
+@pytest.mark.skipif(not engine_checks.bf16_supported(torch.device('cpu')),
                     reason='this CPU has no native bf16')
 def test_image_agents_run_their_convolutions_in_bf16_with_fp32_losses():
     from test_algorithms import ImageSpec, small_config

@@ -4,7 +4,9 @@ Goal-conditioned actor-critic agents: Distributional NCE and the paper's baselin
 Read top to bottom: ``update`` relabels a batch, takes one gradient step on the critic with
 the loss of ``config.algo`` (one ``_critic_*`` method per algorithm family), then one SAC
 step on the actor, which maximises that critic's score of its own action with half of its
-goals swapped for goals of other rows ("random goals", Table 1). The algorithm names and
+goals swapped for goals of other rows ("random goals", Table 1). The NCE family (DNCE, its
+consistency variants and contrastive NCE) is the exception: its update is
+``training.engine``'s, of which this agent is the one-seed case. The algorithm names and
 what each needs live in ``training.algorithms``; the losses in ``training.losses``.
 
 The two non-contrastive baselines of App. D.1 differ in the actor step (``_actor_*`` per
@@ -26,12 +28,13 @@ import torch
 from sim_bridge.tasks import TaskSpec
 from training import algorithms, losses, quantities
 from training.config import TrainConfig
+from training.engine import Engine
+from training.engine_checks import ENGINE_FAMILIES, resolve_precision
 from training.networks import (AtariTorso, DistributionalCritic, LogAlpha, TanhGaussianActor,
                                TwinCritic, TwinQ, squashed_gaussian)
 from training.replay import EpisodeReplay
 from training.transitions import sample_with_steps
 
-TARGET_ENTROPY = 0.0   # for the learned alpha of image tasks (official contrastive RL code)
 C_LEARNING_MAX_WEIGHT = 20.0
 # TD3 (Fujimoto et al. 2018): target policy smoothing noise N(0, 0.2^2) clipped to +-0.5 and
 # exploration noise N(0, 0.1^2), in units of the [-1, 1] action box.
@@ -123,17 +126,19 @@ class Agent:
         if self.image_shape is not None and self.algo.actor == 'sac':
             self.log_alpha = LogAlpha().to(device)
             self.alpha_optimizer = torch.optim.Adam(self.log_alpha.parameters(),
-                                                    lr=config.learning_rate)
-        # bf16 (config.precision) applies to the Atari CNNs here; batched state-task updates
-        # take it in training.seed_batch.
+                                                    lr=config.learning_rate, fused=True)
+        # bf16 (config.precision): the engine's GEMMs (NCE family) and the Atari CNNs.
         self.precision = 'fp32'
-        if self.image_shape is not None:
-            from training.seed_batch import resolve_precision
+        if self.image_shape is not None or self.algo.family in ENGINE_FAMILIES:
             self.precision = resolve_precision(config.precision, device)
+        if self.image_shape is not None:
             for module in self.modules_to_save().values():
                 for torso in module.modules():
                     if isinstance(torso, AtariTorso):
                         torso.bf16 = self.precision == 'bf16'
+        # The training.engine that updates this agent (NCE family): its own, made at the first
+        # update (after a checkpoint has loaded), or the K-seed engine it was put in.
+        self.engine = None
         self.updates = 0
         # Metrics of the last actor step, reported by the updates between (policy_delay > 1).
         self._actor_metrics: dict[str, float] = {}
@@ -145,6 +150,8 @@ class Agent:
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         """Every optimizer a checkpoint holds: 'actor', 'critic' (if any) and the extra ones."""
+        if self.engine is not None:
+            self.engine.export_optimizer_state()
         critic = {} if self.critic_optimizer is None else {'critic': self.critic_optimizer}
         return {'actor': self.actor_optimizer, **critic, **self.extra_optimizers()}
 
@@ -258,11 +265,14 @@ class Agent:
         return self.log_alpha.value.exp().detach()
 
     # -- one update ------------------------------------------------------------------------
-    def update(self, batch: dict[str, np.ndarray]) -> dict[str, float]:
+    def update(self, batch: dict[str, np.ndarray], metrics: bool = True
+               ) -> dict[str, float] | None:
         """
         One critic step then one actor step; returns the metrics as floats.
 
         A non-finite loss gives non-finite metrics, not an exception (the trainer decides).
+        ``metrics=False`` lets the NCE family's engine skip reducing and copying them (it
+        returns None then); the other algorithms always report them.
 
         ``critic_accuracy`` is the critic's accuracy at its own training task: the positive
         ranked first among the batch's goals (NCE family, C-learning), the true bin
@@ -272,6 +282,14 @@ class Agent:
         if missing:
             raise KeyError(f'algo {self.algo.name!r} needs batches from Agent.sample_batch '
                            f'(missing {sorted(missing)})')
+        if self.algo.family in ENGINE_FAMILIES:
+            if self.engine is None:
+                Engine([self], self.precision)
+            if self.engine.k > 1:
+                raise RuntimeError("this agent is one seed of a batched engine: update the "
+                                   "engine with every seed's batch")
+            out = self.engine.update([batch], metrics)
+            return None if out is None else out[0]
         b = self.to_tensors(self.relabel(batch))
         if self.algo.input_normalizer:
             self._update_normalizers(b)
@@ -309,31 +327,6 @@ class Agent:
         master.update(torch.cat([b['state'], b['goal']], dim=-1))
         for module in (self.critic, self.target_critic, self.target_actor):
             module.input_norm.load_state_dict(master.state_dict())
-
-    def _critic_dnce(self, b):
-        """Binary NCE per bin (Alg. 1, Eq. 3) [+ temporal consistency, Eq. 14 / 18]."""
-        cfg = self.config
-        bins = quantities.bin_of_offset(b['offset'], cfg.bins)
-        own_bin, g_repr = self.critic.own_bin_forward(b['state'], b['action'], b['goal'], bins)
-        loss = losses.dnce_critic_loss(own_bin)
-        metrics = {'critic_accuracy': self._top1(own_bin)}
-        if self.algo.consistency:
-            # Target from the same goal k steps later, with the replay's recorded a_{t+k}
-            # (the critic models the average hindsight-relabelled policy of the replay).
-            steps = b['mid_offset']
-            valid = b['mid_valid'] & quantities.consistency_valid(b['offset'], steps, cfg.bins)
-            with torch.no_grad():
-                future = self.critic.diagonal_logits(
-                    self.critic.encode_sa(b['mid_state'], b['mid_action']), g_repr)
-                target = quantities.consistency_target(future, bins, steps, cfg.gamma)
-            consistency = losses.temporal_consistency_loss(own_bin.diagonal(), target, valid)
-            loss = loss + cfg.consistency_weight * consistency
-            metrics['consistency_loss'] = consistency.item()
-        return loss, metrics
-
-    def _critic_cnce(self, b):
-        logits = self.critic(b['state'], b['action'], b['goal'])[..., 0]
-        return losses.cnce_critic_loss(logits), {'critic_accuracy': self._top1(logits)}
 
     def _critic_ensemble(self, b):
         logits = self.critic(b['state'], b['action'], b['goal'])
@@ -402,8 +395,6 @@ class Agent:
         if name == 'c_learning':
             return critic.diagonal(state, action, goal).min(-1).values  # twin-Q min
         diagonal = critic.diagonal_logits(*critic.encode(state, action, goal))
-        if name in ('dnce', 'cnce'):
-            return quantities.log_q(diagonal, self.config.gamma)  # Eq. 12 (h = 1: the logit)
         if name == 'ensemble':
             return diagonal.mean(-1)  # every head estimates the same log Q (+ a constant)
         if name == 'mc_regression':
@@ -427,7 +418,7 @@ class Agent:
         metrics = {'actor_loss': actor_loss.item(), 'entropy': -log_prob.mean().item(),
                    'actor_grad_norm': norm}
         if self.log_alpha is not None:
-            loss = losses.alpha_loss(self.log_alpha.value, log_prob, TARGET_ENTROPY)
+            loss = losses.alpha_loss(self.log_alpha.value, log_prob, algorithms.TARGET_ENTROPY)
             self.alpha_optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.alpha_optimizer.step()

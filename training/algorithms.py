@@ -14,6 +14,9 @@ import dataclasses
 # 0.01, normalised inputs clipped to +-5. Here, not in training.networks, so the policy
 # node's numpy actor reads them without importing torch.
 INPUT_NORM_EPS, INPUT_NORM_CLIP = 0.01, 5.0
+# The learned entropy coefficient of image tasks aims at this entropy (official contrastive RL
+# code).
+TARGET_ENTROPY = 0.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -86,7 +86,7 @@ class TrainConfig:
         None, 'Temporal consistency weight; null = 1.0 for dnce_tc/dnce_tc1, else 0.', low=0.0)
     eval_every: int = setting(5000, 'Environment steps between evaluations.', low=1)
     eval_episodes: int = setting(20, 'Episodes per evaluation (0 = no evaluation).', low=0)
-    # Not a learner_node parameter: only dnce train batches updates (training.seed_batch).
+    # Not a learner_node parameter: only dnce train batches updates (training.engine).
     precision: str = setting('fp32', 'GEMM precision of batched updates: fp32 | bf16 (fp32 '
                              'master weights, losses and Adam; bf16 falls back to fp32 where '
                              'unsupported) | auto (bf16 where the GPU or CPU multiplies it '
@@ -96,7 +96,7 @@ class TrainConfig:
         'auto', 'Seeds (or tasks) of one dnce train process updated in one batched call: on | '
         'off | auto (on a GPU, in bf16, and for cnce; DNCE on a CPU in fp32 updates its seeds '
         'one after another, as fast there and exactly its single runs: '
-        'seed_batch.batching_pays).',
+        'engine_checks.batching_pays).',
         choices=('auto', 'on', 'off'), ros=False)
 
     @classmethod

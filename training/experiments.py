@@ -381,11 +381,11 @@ class NotTrained(RuntimeError):
 
 
 def batches(cell: Cell, seeds: list[int]) -> bool:
-    """Whether ``cell``'s seeds train side by side (``training.seed_batch``)."""
+    """Whether ``cell``'s seeds train side by side (``training.engine``)."""
     from sim_bridge import tasks
-    from training import seed_batch
+    from training import engine_checks
     config = run_config(cell, seeds[0], 1)
-    return seed_batch.unsupported_reason(config, tasks.get_spec(config.task)) is None
+    return engine_checks.unsupported_reason(config, tasks.get_spec(config.task)) is None
 
 
 def _segment(directory: Path) -> int:

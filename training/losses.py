@@ -30,7 +30,7 @@ def dnce_critic_loss(own_bin_logits: torch.Tensor) -> torch.Tensor:
     carry equal weight, which makes the Bayes optimum exactly Eq. 4 / Eq. 11:
     exp(logit) = p(s_{t+H} = g | s, a) / p(g), with no (B-1) factor.
 
-    Leading dimensions (seeds trained side by side, ``training.seed_batch``) give one loss
+    Leading dimensions (seeds trained side by side, ``training.engine``) give one loss
     each.
     """
     batch = own_bin_logits.shape[-1]

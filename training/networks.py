@@ -97,15 +97,16 @@ class DistributionalCritic(nn.Module):
     @staticmethod
     def own_bin_logits(sa_repr, g_repr, bins):
         """
-        ``pairwise_logits(sa, g)[i, j, bins[i]]`` for all i, j, as one dense matmul.
+        ``pairwise_logits(sa, g)[..., i, j, bins[..., i]]`` for all i, j, as one dense matmul.
 
         Row i's representation is zeroed outside its own bin, so the flat (h * repr_dim) inner
         product with every goal picks exactly bin ``bins[i]``: the B x B x h tensor of Alg. 2
-        is never formed, and the work is one GEMM instead of h small batched ones.
+        is never formed, and the work is one GEMM instead of h small batched ones. Leading
+        dimensions (seeds side by side) give one (B, B) matrix each.
         """
-        one_hot = F.one_hot(bins, sa_repr.shape[1]).to(sa_repr.dtype)
-        masked = (sa_repr * one_hot[:, :, None]).flatten(1)
-        return masked @ g_repr.flatten(1).T
+        one_hot = F.one_hot(bins, sa_repr.shape[-2]).to(sa_repr.dtype)
+        masked = (sa_repr * one_hot[..., None]).flatten(-2)
+        return masked @ g_repr.flatten(-2).transpose(-1, -2)
 
     def own_bin_forward(self, state, action, goal, bins, grouped: bool | None = None):
         """

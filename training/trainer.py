@@ -8,7 +8,7 @@ per evaluation), plus ``success.png`` and ``summary.json`` written here.
 
 ``train_seeds`` trains K seeds in one process: each has its own networks, optimizer state,
 replay, envs and random streams and writes ``OUT/seed_<k>/`` exactly as ``train`` writes a
-single run; their updates are batched into shared kernels (``training.seed_batch``) where the
+single run; their updates are batched into shared kernels (``training.engine``) where the
 algorithm allows, so seed k of a batched run follows the single run of seed k. ``train_tasks``
 batches the same way across tasks of one shape (sawyer_push and sawyer_bin), into
 ``OUT/<task>/seed_<k>/``.
@@ -27,7 +27,8 @@ import numpy as np
 from tqdm import tqdm
 
 from sim_bridge import tasks
-from training import seed_batch
+from training import engine_checks
+from training.engine import Engine
 from training.agent import pick_device
 from training.config import TrainConfig
 from training.learner_core import CSV_FIELDS, LearnerCore, NonFiniteLoss
@@ -161,9 +162,9 @@ def train_seeds(config: TrainConfig, seeds, out_dir: str | Path, resume: bool = 
     Returns ``{'seeds': [...], 'runs': [summary per seed], 'wall_s', 'batched', 'precision'}``
     and writes it to ``OUT/summary.json``.
     """
-    seeds = seed_batch.check_seeds(seeds)
+    seeds = engine_checks.check_seeds(seeds)
     dev = pick_device(device)
-    seed_batch.check_memory(config, tasks.get_spec(config.task), len(seeds), dev)
+    engine_checks.check_memory(config, tasks.get_spec(config.task), len(seeds), dev)
     configs = [dataclasses.replace(config, seed=s) for s in seeds]
     start = time.perf_counter()
     runs = _train(configs, [seed_dir(out_dir, s) for s in seeds], resume, device, progress)
@@ -182,14 +183,14 @@ def train_tasks(config: TrainConfig, task_names, seeds, out_dir: str | Path,
     Train ``config`` on every task x seed in one process, into ``OUT/<task>/seed_<k>/``.
 
     The tasks must share observation and action sizes and episode length
-    (``seed_batch.check_tasks``); each run is then exactly the single run of its task and
+    (``engine_checks.check_tasks``); each run is then exactly the single run of its task and
     seed, only its updates are batched with the others'.
     """
-    task_names = seed_batch.check_tasks(task_names)
-    seeds = seed_batch.check_seeds(seeds)
+    task_names = engine_checks.check_tasks(task_names)
+    seeds = engine_checks.check_seeds(seeds)
     dev = pick_device(device)
-    seed_batch.check_memory(config, tasks.get_spec(task_names[0]),
-                            len(seeds) * len(task_names), dev)
+    engine_checks.check_memory(config, tasks.get_spec(task_names[0]),
+                               len(seeds) * len(task_names), dev)
     pairs = [(t, s) for t in task_names for s in seeds]
     configs = [dataclasses.replace(config, task=t, seed=s) for t, s in pairs]
     for c in configs:
@@ -222,21 +223,21 @@ def train_runs(configs: list[TrainConfig], out_dirs, resume: bool = False,
 def _engine(runs: list[_SeedRun], precision: str):
     """Return the batched update of these seeds, or None: each agent updates on its own."""
     config, spec = runs[0].config, runs[0].spec
-    if seed_batch.unsupported_reason(config, spec) is not None:
+    if engine_checks.unsupported_reason(config, spec) is not None:
         return None
     family = runs[0].core.agent.algo.family
-    if not seed_batch.batching_pays(config.seed_batching, len(runs), precision,
-                                    runs[0].core.agent.device, family):
+    if not engine_checks.batching_pays(config.seed_batching, len(runs), precision,
+                                       runs[0].core.agent.device, family):
         return None
-    return seed_batch.SeedBatch([r.core.agent for r in runs], precision)
+    return Engine([r.core.agent for r in runs], precision)
 
 
 def _train(configs: list[TrainConfig], out_dirs: list[Path], resume: bool, device,
            progress: bool) -> list[dict]:
     config = configs[0]
     runs = [_SeedRun(c, d, resume, device) for c, d in zip(configs, out_dirs)]
-    precision = seed_batch.resolve_precision(getattr(config, 'precision', 'fp32'),
-                                             runs[0].core.agent.device)
+    precision = engine_checks.resolve_precision(getattr(config, 'precision', 'fp32'),
+                                                runs[0].core.agent.device)
     engine = _engine(runs, precision)
     if engine is None:
         precision = runs[0].core.agent.precision  # bf16 CNNs of image agents, else fp32

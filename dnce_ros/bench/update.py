@@ -9,14 +9,14 @@ the median over rounds. FLOPs per update are counted by ``torch.utils.flop_count
 matrix products actually executed, forward and backward) and turned into achieved GFLOP/s,
 compared with a dense 2048^3 matmul timed in the same rounds (fp32 and bf16).
 
-Seed batching (``training.seed_batch``): the batched DNCE update of K = 1 and K seeds
+Seed batching (``training.engine``): the batched DNCE update of K = 1 and K seeds
 (``seeds``, default 5) in fp32 and bf16, timed in the same rounds; one batched call advances
 every seed by one update, so its calls/s are the per-seed updates/s, and
 ``ratios.per_seed_speedup_k5`` divides the best of them by the single agent's fp32 DNCE
 updates/s. ``gemm_bf16`` is the bf16 rate of the update's largest GEMM shape, stacked for K
 seeds, the limit of the bf16 update. ``k5_batched_<precision>_vs_one_by_one_fp32`` (and the
 ``cnce_`` one) compare K seeds in one batched call with the same K single agents updated one
-after another: the figure behind ``seed_batch.batching_pays``. The image DNCE update
+after another: the figure behind ``engine_checks.batching_pays``. The image DNCE update
 (fetch_reach_image sizes: Atari CNN, 64x64x3 states and goals) runs in fp32 and with bf16
 convolutions.
 
@@ -37,7 +37,8 @@ from torch.nn import functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 from sim_bridge.tasks import get_spec
-from training import algorithms, quantities, seed_batch
+from training import algorithms, engine_checks, quantities
+from training.engine import Engine
 from training.agent import Agent, frozen, pick_device
 from training.config import TrainConfig
 from training.networks import DistributionalCritic, TanhGaussianActor
@@ -155,14 +156,14 @@ def run_update_bench(batch_size: int = 256, seconds: float = 1.0, rounds: int = 
 
 
 class _Batched:
-    """K seeds' agents updated by one ``SeedBatch`` (one call: one update per seed)."""
+    """K seeds' agents updated by one ``Engine`` (one call: one update per seed)."""
 
     def __init__(self, spec, config, device, seeds: int, precision: str):
         agents = []
         for seed in range(seeds):
             torch.manual_seed(seed)
             agents.append(Agent(spec, config, device, torch.Generator().manual_seed(seed)))
-        self.engine = seed_batch.SeedBatch(agents, precision)
+        self.engine = Engine(agents, precision)
         self.seeds = seeds
 
     def update(self, batches):
@@ -186,7 +187,7 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
     names = list(dict.fromkeys(['dnce', *(algos or algorithms.ALGORITHMS)]))
     runners = {name: Agent(spec, _config(name, batch_size), dev) for name in names}
     runners['literal_alg1'] = LiteralAlg1(spec, _config('dnce', batch_size), dev)
-    bf16 = seed_batch.bf16_supported(dev)
+    bf16 = engine_checks.bf16_supported(dev)
     precisions = ('fp32', 'bf16') if bf16 else ('fp32',)
     for k in dict.fromkeys((1, seeds)):
         for precision in precisions:
@@ -266,7 +267,7 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
     ratios[f'k{seeds}_bf16_vs_fp32'] = (batched['bf16'] / batched['fp32'] if bf16
                                         else float('nan'))
     ratios['k1_engine_vs_agent'] = updates['dnce_k1_fp32'] / updates['dnce']
-    # The choice of seed_batch.batching_pays: K seeds in one batched call against the same K
+    # The choice of engine_checks.batching_pays: K seeds in one batched call against the same K
     # agents updated one after another (seed-updates per second, > 1: batching wins).
     for p in precisions:
         ratios[f'k{seeds}_batched_{p}_vs_one_by_one_fp32'] = (

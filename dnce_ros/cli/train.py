@@ -60,10 +60,10 @@ def run(args) -> int:
             overrides[key.strip()] = yaml_value(value)
         config = TrainConfig.from_yaml(config_path, **overrides)
         if args.seeds is not None:
-            from training.seed_batch import check_seeds
+            from training.engine_checks import check_seeds
             check_seeds(args.seeds)
         if args.tasks is not None:
-            from training.seed_batch import check_tasks
+            from training.engine_checks import check_tasks
             check_tasks(args.tasks)
     except (ValueError, OSError) as exc:
         err('train', str(exc))
