@@ -53,6 +53,10 @@ alpha: 0.0
 # Temporal consistency weight; null = 1.0 for dnce_tc/dnce_tc1, else 0.
 consistency_weight: null
 
+# Updates between reads of the losses, gradient norms and accuracy (logs, TensorBoard, the
+# stop on a non-finite loss); 1 reads every update.
+metrics_every: 10
+
 # Environment steps between evaluations.
 eval_every: 5000
 

@@ -84,6 +84,9 @@ class TrainConfig:
     alpha: float = setting(0.0, 'Entropy coefficient; 0 for state tasks.', low=0.0)
     consistency_weight: typing.Optional[float] = setting(
         None, 'Temporal consistency weight; null = 1.0 for dnce_tc/dnce_tc1, else 0.', low=0.0)
+    metrics_every: int = setting(10, 'Updates between reads of the losses, gradient norms and '
+                                 'accuracy (logs, TensorBoard, the stop on a non-finite loss); '
+                                 '1 reads every update.', low=1)
     eval_every: int = setting(5000, 'Environment steps between evaluations.', low=1)
     eval_episodes: int = setting(20, 'Episodes per evaluation (0 = no evaluation).', low=0)
     # Not a learner_node parameter: only dnce train batches updates (training.engine).

@@ -32,9 +32,10 @@ from torch.nn import functional as F
 
 from training import losses, quantities
 from training.algorithms import TARGET_ENTROPY
-from training.engine_checks import ENGINE_FAMILIES, resolve_precision
+from training.engine_checks import ENGINE_FAMILIES, keep_freed_memory, resolve_precision
 from training.networks import (LOG_STD_MAX, LOG_STD_MIN, DistributionalCritic,
-                               own_bin_grouped, squashed_gaussian)
+                               squashed_gaussian)
+from training.own_bin import own_bin_head
 
 _DTYPES = {'fp32': torch.float32, 'bf16': torch.bfloat16}
 OWN_BIN_KERNELS = ('auto', 'grouped', 'dense')
@@ -47,7 +48,12 @@ def _linear_layers(sequential) -> list:
 
 
 class _Placement:
-    """Where a per-seed parameter lives: member ``member`` of stacked tensor ``stack``."""
+    """
+    Where a per-seed parameter lives: member ``member`` of stacked tensor ``stack``.
+
+    Weights are stacked as (members, in, out), the transpose of ``nn.Linear``'s: a GEMM's
+    weight gradient then comes out contiguous, as fused Adam needs it, with no copy.
+    """
 
     __slots__ = ('stack', 'member', 'index')
 
@@ -55,7 +61,8 @@ class _Placement:
         self.stack, self.member, self.index = stack, member, index
 
     def view(self, tensor: torch.Tensor) -> torch.Tensor:
-        return tensor[self.member][self.index]
+        member = tensor[self.member]
+        return (member.T if member.dim() == 2 else member)[self.index]
 
 
 def own_bin_kernel(setting: str, device: torch.device, dtype: torch.dtype) -> str:
@@ -84,6 +91,8 @@ class Engine:
         if first.algo.family not in ENGINE_FAMILIES:
             raise ValueError(f'algo {first.algo.name!r} does not update in the engine '
                              f'(families: {", ".join(ENGINE_FAMILIES)})')
+        if self.device.type == 'cpu':
+            keep_freed_memory()  # every update reallocates the same few MB
         self.image = first.image_shape is not None
         if self.image and self.k > 1:
             raise ValueError('image tasks are trained seed after seed (batched: state tasks)')
@@ -124,9 +133,10 @@ class Engine:
 
     def _place(self, stack, member, param, index=None):
         index = index if index is not None else tuple(slice(0, n) for n in param.shape)
+        place = _Placement(stack, member, index)
         with torch.no_grad():
-            stack[member][index] = param.detach()
-        self.placements[param] = _Placement(stack, member, index)
+            place.view(stack).copy_(param.detach())
+        self.placements[param] = place
 
     def _stack_critic(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
         sa = [_linear_layers(a.critic.sa_encoder) for a in self.agents]
@@ -136,13 +146,13 @@ class Engine:
         for i in range(len(sa[0])):
             out_dim = sa[0][i].out_features
             in_dim = max(sa[0][i].in_features, g[0][i].in_features)
-            weight, bias = self._stack(len(members), (out_dim, in_dim)), self._stack(
+            weight, bias = self._stack(len(members), (in_dim, out_dim)), self._stack(
                 len(members), (out_dim,))
             for m, linears in enumerate(members):
                 self._place(weight, m, linears[i].weight)
                 self._place(bias, m, linears[i].bias)
             layers.append((weight, bias))
-        self.in_width = layers[0][0].shape[-1]
+        self.in_width = layers[0][0].shape[1]
         return layers
 
     def _stack_actor(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -150,7 +160,7 @@ class Engine:
         torsos = [_linear_layers(a.actor.torso) for a in self.agents]
         layers = []
         for i, first in enumerate(torsos[0]):
-            weight = self._stack(self.k, tuple(first.weight.shape))
+            weight = self._stack(self.k, tuple(first.weight.T.shape))
             bias = self._stack(self.k, tuple(first.bias.shape))
             for m, linears in enumerate(torsos):
                 self._place(weight, m, linears[i].weight)
@@ -158,7 +168,7 @@ class Engine:
             layers.append((weight, bias))
         action_dim, width = self.agents[0].actor.mean.weight.shape
         self.action_dim = action_dim
-        weight, bias = self._stack(self.k, (2 * action_dim, width)), self._stack(
+        weight, bias = self._stack(self.k, (width, 2 * action_dim)), self._stack(
             self.k, (2 * action_dim,))
         mean, log_std = slice(0, action_dim), slice(action_dim, 2 * action_dim)
         for m, agent in enumerate(self.agents):
@@ -240,7 +250,7 @@ class Engine:
                 weight, bias = weight[members], bias[members]
             if detach:
                 weight, bias = weight.detach(), bias.detach()
-            x = torch.baddbmm(bias[:, None, :], x, weight.transpose(1, 2))
+            x = torch.baddbmm(bias[:, None, :], x, weight)
             if i < len(layers) - 1:
                 x = F.relu(x)
         return x
@@ -285,29 +295,28 @@ class Engine:
         """
         Each seed's own-bin logits (K, B, B), and the goals' representations (K, B, h*d).
 
-        ``hidden`` (2K, B, width) is the encoders' last hidden layer. 'dense': every bin of
-        the sa head, masked to row i's own bin H_i, times every goal's h*d representation:
-        logits[i, j, H_i] of Alg. 2 in one GEMM per seed. 'grouped': per bin, only that bin's
-        d outputs for the rows labelled with it, and their products with every goal's bin.
+        ``hidden`` (2K, B, width) is the encoders' last hidden layer. 'grouped': per bin,
+        only that bin's d outputs for the rows labelled with it, and their products with
+        every goal's bin (``own_bin.own_bin_head``). 'dense': every bin of the sa head,
+        masked to row i's own bin H_i, times every goal's h*d representation: logits[i, j,
+        H_i] of Alg. 2 in one GEMM per seed.
         """
         k, cfg = self.k, self.config
         weight, bias = last
-        # split/unbind, not indexing: an index's backward zero-fills a full-size gradient.
+        if self.own_bin == 'grouped':
+            logits, g = own_bin_head(hidden, weight, bias, bins, cfg.repr_dim)
+            return logits.float(), g
+        # split, not indexing: an index's backward zero-fills a full-size gradient.
         (sa_weight, g_weight), (sa_bias, g_bias) = weight.split(k), bias.split(k)
         sa_hidden, g_hidden = hidden.split(k)
-        g = torch.baddbmm(g_bias[:, None, :], g_hidden, g_weight.transpose(1, 2))
-        goals = g.unflatten(-1, (cfg.bins, cfg.repr_dim))
-        if self.own_bin == 'dense':
-            sa = torch.baddbmm(sa_bias[:, None, :], sa_hidden, sa_weight.transpose(1, 2))
-            sa = sa.unflatten(-1, (cfg.bins, cfg.repr_dim))
-            return DistributionalCritic.own_bin_logits(sa, goals, bins).float(), g
-        out = [own_bin_grouped(features, w, b, own_goals, own_bins)
-               for features, w, b, own_goals, own_bins in zip(
-                   sa_hidden.unbind(0), sa_weight.unbind(0), sa_bias.unbind(0),
-                   goals.unbind(0), bins.unbind(0))]
-        return torch.stack(out).float(), g
+        g = torch.baddbmm(g_bias[:, None, :], g_hidden, g_weight)
+        sa = torch.baddbmm(sa_bias[:, None, :], sa_hidden, sa_weight)
+        shape = (cfg.bins, cfg.repr_dim)
+        logits = DistributionalCritic.own_bin_logits(sa.unflatten(-1, shape),
+                                                     g.unflatten(-1, shape), bins)
+        return logits.float(), g
 
-    def _consistency(self, b, bins, own_logits, g) -> torch.Tensor:
+    def _consistency(self, b, bins, own_logits, g, critic) -> torch.Tensor:
         """
         Each seed's temporal consistency loss (Eq. 14 / 18).
 
@@ -322,7 +331,7 @@ class Engine:
         with torch.no_grad():
             features = self._critic_features(b['mid_state'])
             mid = self._mlp(self._pad(torch.cat([features, b['mid_action']], dim=-1)),
-                            self._pairs(self._critic_compute), slice(0, k))
+                            critic, slice(0, k))
             future = (mid.unflatten(-1, shape) * g.detach().unflatten(-1, shape)).sum(-1)
             target = quantities.consistency_target(future.float().flatten(0, 1),
                                                    bins.flatten(), steps.flatten(), cfg.gamma)
@@ -337,8 +346,8 @@ class Engine:
         """
         grads = torch.autograd.grad(loss.sum(), compute + torso_params)
         for param, grad in zip(params + torso_params, grads):
-            # contiguous: a GEMM's weight gradient comes transposed, and fused Adam (torch
-            # 2.13, CPU) reads a strided gradient as if it were dense.
+            # Fused Adam (torch 2.13, CPU) reads a strided gradient as if it were dense; the
+            # stacks' (in, out) layout gives contiguous ones, and this keeps it so.
             param.grad = grad.to(param.dtype).contiguous()
         norms = None
         if metrics:
@@ -357,6 +366,55 @@ class Engine:
         self._refresh(compute, params)
         return norms
 
+    # -- the two losses (pure functions of the weights and the batch: what compiles) --------
+    def _critic_loss(self, b, critic_weights):
+        """Each seed's critic loss (K,), the logits ranked for accuracy, and the consistency."""
+        k, cfg = self.k, self.config
+        critic = self._pairs(critic_weights)
+        sa_in = torch.cat([self._critic_features(b['state']), b['action']], dim=-1)
+        critic_in = torch.cat([self._pad(sa_in), self._pad(self._critic_features(b['goal']))])
+        consistency = None
+        if self.family == 'dnce':
+            bins = quantities.bin_of_offset(b['offset'], cfg.bins)
+            hidden = F.relu(self._mlp(critic_in, critic[:-1]))
+            logits, g = self._own_bin_logits(hidden, critic[-1], bins)
+            loss = losses.dnce_critic_loss(logits)
+            if self.consistency:
+                consistency = self._consistency(b, bins, logits.diagonal(dim1=1, dim2=2), g,
+                                                critic)
+                loss = loss + cfg.consistency_weight * consistency
+        else:
+            out = self._mlp(critic_in, critic)
+            logits = torch.bmm(out[:k], out[k:].transpose(1, 2)).float()
+            loss = losses.cnce_critic_loss(logits)
+        return loss, logits.detach(), consistency
+
+    def _actor_loss(self, b, swap, noise, alpha, actor_weights, critic_weights):
+        """
+        Each seed's actor loss (K,) and the log-probabilities of its sampled actions.
+
+        The score is log Q (Eq. 12) of the diagonal pairs, through the critic's weights
+        after its step, with no gradient to them.
+        """
+        k, cfg = self.k, self.config
+        goal = torch.where(swap[..., None], b['goal'].roll(1, dims=1), b['goal'])
+        head = self._mlp(self._policy_input(b['state'], goal), self._pairs(actor_weights))
+        head = head.float()
+        mean, log_std = head[..., :self.action_dim], head[..., self.action_dim:]
+        action, log_prob = squashed_gaussian(mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX),
+                                             noise)
+        critic = self._pairs(critic_weights)
+        with torch.no_grad():
+            g = self._mlp(self._pad(self._critic_features(goal)), critic, slice(k, 2 * k))
+            state_features = self._critic_features(b['state'])
+        sa = self._mlp(self._pad(torch.cat([state_features, action], dim=-1)), critic,
+                       slice(0, k), detach=True)
+        shape = (cfg.bins if self.family == 'dnce' else 1, cfg.repr_dim)
+        diagonal = (sa.float().unflatten(-1, shape) * g.float().unflatten(-1, shape)).sum(-1)
+        score = (quantities.log_q(diagonal, cfg.gamma) if self.family == 'dnce'
+                 else diagonal[..., 0])
+        return losses.goal_conditioned_actor_loss(score, log_prob, alpha), log_prob
+
     # -- one update ------------------------------------------------------------------------
     def update(self, batches: list[dict], metrics: bool = True) -> list[dict[str, float]] | None:
         """
@@ -369,29 +427,12 @@ class Engine:
             raise ValueError(f'{len(batches)} batches for {self.k} seeds')
         k, cfg = self.k, self.config
         b = self._tensors(batches)
-        critic = self._pairs(self._critic_compute)
-
-        # Critic: both encoders of every seed in one stacked MLP.
-        sa_in = torch.cat([self._critic_features(b['state']), b['action']], dim=-1)
-        goal_features = self._critic_features(b['goal'])
-        critic_in = torch.cat([self._pad(sa_in), self._pad(goal_features)])
-        if self.family == 'dnce':
-            bins = quantities.bin_of_offset(b['offset'], cfg.bins)
-            hidden = F.relu(self._mlp(critic_in, critic[:-1]))
-            logits, g = self._own_bin_logits(hidden, critic[-1], bins)
-            critic_loss = losses.dnce_critic_loss(logits)
-            if self.consistency:
-                consistency = self._consistency(b, bins, logits.diagonal(dim1=1, dim2=2), g)
-                critic_loss = critic_loss + cfg.consistency_weight * consistency
-        else:
-            out = self._mlp(critic_in, critic)
-            logits = torch.bmm(out[:k], out[k:].transpose(1, 2)).float()
-            critic_loss = losses.cnce_critic_loss(logits)
+        critic_loss, logits, consistency = self._critic_loss(b, self._critic_compute)
         critic_norm = self._step(self.critic_optimizer, critic_loss, self._critic_compute,
                                  self.critic_params, self.critic_torso_params, metrics)
 
-        # Actor: each seed's random-goal swap and noise from its own generator, in the order
-        # a single agent draws them.
+        # Each seed's random-goal swap and noise from its own generator, in the order a
+        # single agent draws them.
         swaps, noises = [], []
         for agent in self.agents:
             swaps.append(torch.rand(cfg.batch_size, generator=agent.generator)
@@ -400,29 +441,14 @@ class Engine:
                                       generator=agent.generator))
         swap = torch.stack(swaps).to(self.device)
         noise = torch.stack(noises).to(self.device)
-        goal = torch.where(swap[..., None], b['goal'].roll(1, dims=1), b['goal'])
-        actor = self._pairs(self._actor_compute)
-        head = self._mlp(self._policy_input(b['state'], goal), actor).float()
-        mean, log_std = head[..., :self.action_dim], head[..., self.action_dim:]
-        action, log_prob = squashed_gaussian(mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX),
-                                             noise)
-        critic = self._pairs(self._critic_compute)   # after the critic's step
-        with torch.no_grad():
-            g = self._mlp(self._pad(self._critic_features(goal)), critic, slice(k, 2 * k))
-            state_features = self._critic_features(b['state'])
-        sa = self._mlp(self._pad(torch.cat([state_features, action], dim=-1)), critic,
-                       slice(0, k), detach=True)
-        shape = (cfg.bins if self.family == 'dnce' else 1, cfg.repr_dim)
-        diagonal = (sa.float().unflatten(-1, shape) * g.float().unflatten(-1, shape)).sum(-1)
-        score = (quantities.log_q(diagonal, cfg.gamma) if self.family == 'dnce'
-                 else diagonal[..., 0])
         alpha = (cfg.alpha if self.log_alpha is None
                  else self.log_alpha.value.exp().detach())
-        actor_loss = losses.goal_conditioned_actor_loss(score, log_prob, alpha)
+        actor_loss, log_prob = self._actor_loss(b, swap, noise, alpha, self._actor_compute,
+                                                self._critic_compute)
         actor_norm = self._step(self.actor_optimizer, actor_loss, self._actor_compute,
                                 self.actor_params, self.actor_torso_params, metrics)
         if self.log_alpha is not None:
-            loss = losses.alpha_loss(self.log_alpha.value, log_prob, TARGET_ENTROPY)
+            loss = losses.alpha_loss(self.log_alpha.value, log_prob.detach(), TARGET_ENTROPY)
             self.alpha_optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.alpha_optimizer.step()
@@ -432,7 +458,7 @@ class Engine:
         if not metrics:
             return None
         rows = torch.arange(cfg.batch_size, device=self.device)
-        accuracy = (logits.detach().argmax(-1) == rows).float().mean(-1)
+        accuracy = (logits.argmax(-1) == rows).float().mean(-1)
         names = list(METRIC_NAMES)
         values = [critic_loss.detach(), accuracy, critic_norm, actor_loss.detach(),
                   -log_prob.detach().mean(-1), actor_norm]

@@ -9,6 +9,7 @@ What is checked before the update engine (``training.engine``) runs: precision, 
 """
 from __future__ import annotations
 
+import ctypes
 import os
 import warnings
 
@@ -209,3 +210,21 @@ def unsupported_reason(config, spec) -> str | None:
     if spec.is_image:
         return 'image tasks are trained seed after seed (batched: state tasks)'
     return None
+
+
+def keep_freed_memory() -> bool:
+    """
+    Keep freed blocks of up to 32 MiB in the heap (glibc), for the rest of this process.
+
+    An update allocates and frees the same few-MB activations and gradients every time.
+    glibc serves blocks over its (adaptive) mmap threshold with fresh pages and returns the
+    heap's free top to the OS, so each update pays page faults for memory it just freed.
+    Returns whether the setting took (False off glibc).
+    """
+    try:
+        libc = ctypes.CDLL('libc.so.6')
+    except OSError:
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(libc.mallopt(m_mmap_threshold, 32 << 20)
+                and libc.mallopt(m_trim_threshold, 1 << 30))

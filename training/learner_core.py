@@ -183,12 +183,19 @@ class LearnerCore:
     def sample_batch(self) -> dict[str, np.ndarray]:
         return self.agent.sample_batch(self.replay, self.rng)
 
+    def wants_metrics(self) -> bool:
+        """Whether the next update reads its metrics (every ``metrics_every``-th one)."""
+        return self.agent.updates % self.config.metrics_every == 0
+
     def update(self) -> dict[str, float]:
         """One update of the agent on a fresh batch; NonFiniteLoss if it diverged."""
-        return self.record(self.agent.update(self.sample_batch()))
+        return self.record(self.agent.update(self.sample_batch(), self.wants_metrics()))
 
-    def record(self, metrics: dict[str, float]) -> dict[str, float]:
-        """Keep the metrics of an update made elsewhere (seed batching), or stop on NaN."""
+    def record(self, metrics: dict[str, float] | None) -> dict[str, float]:
+        """Keep the metrics of an update (None: not read this time), or stop on NaN."""
+        if metrics is None:
+            self.counters['updates'] = self.agent.updates
+            return self.metrics
         if not all(math.isfinite(v) for v in metrics.values()):
             raise NonFiniteLoss(f'non-finite loss at update {self.agent.updates}: {metrics}; '
                                 f'the last finite checkpoint is kept in '

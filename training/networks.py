@@ -8,6 +8,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from training.algorithms import INPUT_NORM_CLIP, INPUT_NORM_EPS
+from training.own_bin import own_bin_head
 
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
@@ -119,34 +120,24 @@ class DistributionalCritic(nn.Module):
         ``grouped=None`` groups on the CPU only. Returns ``(own_bin (B, B), g_repr (B, h, d))``,
         equal to ``own_bin_logits`` of ``encode`` up to float rounding either way.
         """
-        g_repr = self.encode_g(goal)
         features = self.sa_encoder[:-1](torch.cat([self._features(state), action], dim=-1))
         head = self.sa_encoder[-1]
         if not (features.device.type == 'cpu' if grouped is None else grouped):
+            g_repr = self.encode_g(goal)
             sa_repr = head(features).view(-1, self.bins, self.repr_dim)
             return self.own_bin_logits(sa_repr, g_repr, bins), g_repr
-        return own_bin_grouped(features, head.weight, head.bias, g_repr, bins), g_repr
+        g_features, g_head = self.g_encoder[:-1](self._features(goal)), self.g_encoder[-1]
+        # One stack of both heads (zero-padded to one width, as the engine stacks them).
+        width = max(features.shape[-1], g_features.shape[-1])
+        hidden = [F.pad(x, (0, width - x.shape[-1])) for x in (features, g_features)]
+        weight = [F.pad(h.weight.T, (0, 0, 0, width - h.in_features)) for h in (head, g_head)]
+        own, g_repr = own_bin_head(torch.stack(hidden), torch.stack(weight),
+                                   torch.stack([head.bias, g_head.bias]), bins[None],
+                                   self.repr_dim)
+        return own[0], g_repr[0].view(-1, self.bins, self.repr_dim)
 
     def forward(self, state, action, goal):
         return self.pairwise_logits(*self.encode(state, action, goal))
-
-
-def own_bin_grouped(features, weight, bias, g_repr, bins):
-    """
-    Own-bin logits (B, B) from the sa encoder's last-layer input, rows grouped by bin.
-
-    ``weight``/``bias`` are that last layer's (h*d, in) and (h*d,); ``g_repr`` is (B, h, d).
-    Per bin k, only bin k's d outputs for the rows labelled k, times every goal's bin k.
-    """
-    repr_dim = g_repr.shape[-1]
-    order = torch.argsort(bins, stable=True)
-    counts = torch.bincount(bins, minlength=g_repr.shape[1]).tolist()
-    # split/unbind (not indexing in the loop) so the backward is one cat, not h scatters.
-    weights, biases = weight.split(repr_dim), bias.split(repr_dim)
-    goals = g_repr.unbind(1)
-    blocks = [F.linear(rows, weights[k], biases[k]) @ goals[k].T  # (n_k, B)
-              for k, rows in enumerate(features[order].split(counts)) if len(rows)]
-    return torch.cat(blocks)[torch.argsort(order)]
 
 
 class TwinCritic(nn.Module):

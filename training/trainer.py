@@ -308,5 +308,6 @@ def _update(runs: list[_SeedRun], engine) -> None:
                 run.core.update()
         return
     batches = [run.core.sample_batch() for run in runs]
-    for run, metrics in zip(runs, engine.update(batches)):
-        run.core.record(metrics)
+    metrics = engine.update(batches, runs[0].core.wants_metrics())
+    for run, seed_metrics in zip(runs, metrics or [None] * len(runs)):
+        run.core.record(seed_metrics)
