@@ -95,6 +95,11 @@ class TrainConfig:
                              'unsupported) | auto (bf16 where the GPU or CPU multiplies it '
                              'natively, else fp32).', choices=('fp32', 'bf16', 'auto'),
                              ros=False)
+    compile: str = setting(
+        'auto', 'torch.compile the NCE-family losses (forward and backward; static shapes, '
+        'the dense own-bin kernel): on | off | auto (on a GPU; off on a CPU, where eager is as '
+        'fast: docs/RESULTS.md). A compile failure warns once and trains eagerly.',
+        choices=('auto', 'on', 'off'), ros=False)
     seed_batching: str = setting(
         'auto', 'Seeds (or tasks) of one dnce train process updated in one batched call: on | '
         'off | auto (on a GPU, in bf16, and for cnce; DNCE on a CPU in fp32 updates its seeds '

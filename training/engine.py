@@ -26,6 +26,8 @@ the agent's Atari CNNs in front of the stacked MLPs and learn the entropy coeffi
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 from torch.nn import functional as F
@@ -84,7 +86,8 @@ def own_bin_kernel(setting: str, device: torch.device, dtype: torch.dtype) -> st
 class Engine:
     """Update K agents (same config, their own seeds and batches) together; see above."""
 
-    def __init__(self, agents: list, precision: str = 'fp32', own_bin: str = 'auto'):
+    def __init__(self, agents: list, precision: str = 'fp32', own_bin: str = 'auto',
+                 compile: bool = False):
         self.agents, self.k = list(agents), len(agents)
         first = self.agents[0]
         self.config, self.spec, self.device = first.config, first.spec, first.device
@@ -99,7 +102,13 @@ class Engine:
         self.family, self.consistency = first.algo.family, first.algo.consistency
         self.dtype = _DTYPES[resolve_precision(precision, self.device)]
         self.precision = 'bf16' if self.dtype == torch.bfloat16 else 'fp32'
-        self.own_bin = own_bin_kernel(own_bin, self.device, self.dtype)
+        # Compiled, the own-bin logits are dense: the grouped kernel's shapes follow the bins.
+        self.own_bin = 'dense' if compile else own_bin_kernel(own_bin, self.device, self.dtype)
+        self.compiled = compile
+        self._losses = {'critic': self._critic_loss, 'actor': self._actor_loss}
+        if compile:
+            self._losses = {name: torch.compile(fn, dynamic=False)
+                            for name, fn in self._losses.items()}
         self.placements: dict[torch.nn.Parameter, _Placement] = {}
         self.critic_layers = self._stack_critic()
         self.actor_layers = self._stack_actor()
@@ -415,6 +424,20 @@ class Engine:
                  else diagonal[..., 0])
         return losses.goal_conditioned_actor_loss(score, log_prob, alpha), log_prob
 
+    def _loss(self, name: str, *args):
+        """Call a loss, compiled or eager; a compile failure warns once and goes eager."""
+        try:
+            return self._losses[name](*args)
+        except Exception as error:  # noqa: B902 (any compiler error: the eager path remains)
+            if not self.compiled:
+                raise
+            warnings.warn(f'torch.compile of the update failed ({type(error).__name__}: '
+                          f'{str(error).splitlines()[0] if str(error) else ""}); training '
+                          f'in eager mode', RuntimeWarning, stacklevel=3)
+            self.compiled = False
+            self._losses = {'critic': self._critic_loss, 'actor': self._actor_loss}
+            return self._losses[name](*args)
+
     # -- one update ------------------------------------------------------------------------
     def update(self, batches: list[dict], metrics: bool = True) -> list[dict[str, float]] | None:
         """
@@ -427,7 +450,7 @@ class Engine:
             raise ValueError(f'{len(batches)} batches for {self.k} seeds')
         k, cfg = self.k, self.config
         b = self._tensors(batches)
-        critic_loss, logits, consistency = self._critic_loss(b, self._critic_compute)
+        critic_loss, logits, consistency = self._loss('critic', b, self._critic_compute)
         critic_norm = self._step(self.critic_optimizer, critic_loss, self._critic_compute,
                                  self.critic_params, self.critic_torso_params, metrics)
 
@@ -443,8 +466,8 @@ class Engine:
         noise = torch.stack(noises).to(self.device)
         alpha = (cfg.alpha if self.log_alpha is None
                  else self.log_alpha.value.exp().detach())
-        actor_loss, log_prob = self._actor_loss(b, swap, noise, alpha, self._actor_compute,
-                                                self._critic_compute)
+        actor_loss, log_prob = self._loss('actor', b, swap, noise, alpha,
+                                          self._actor_compute, self._critic_compute)
         actor_norm = self._step(self.actor_optimizer, actor_loss, self._actor_compute,
                                 self.actor_params, self.actor_torso_params, metrics)
         if self.log_alpha is not None:

@@ -228,3 +228,20 @@ def keep_freed_memory() -> bool:
     m_trim_threshold, m_mmap_threshold = -1, -3
     return bool(libc.mallopt(m_mmap_threshold, 32 << 20)
                 and libc.mallopt(m_trim_threshold, 1 << 30))
+
+
+COMPILE_SETTINGS = ('auto', 'on', 'off')
+
+
+def resolve_compile(setting: str, device: torch.device) -> bool:
+    """
+    Whether the engine compiles its losses: 'auto' is on a GPU only.
+
+    On the CPUs measured (docs/RESULTS.md, "Where an update's time goes") the update is bound
+    by its fp32 GEMMs, which Inductor calls as they are; its fused elementwise code and the
+    dense own-bin kernel it needs (the grouped one has data-dependent shapes) made no gain.
+    """
+    if setting not in COMPILE_SETTINGS:
+        raise ValueError(f'compile must be one of {", ".join(COMPILE_SETTINGS)}, '
+                         f'got {setting!r}')
+    return setting == 'on' or (setting == 'auto' and device.type == 'cuda')
