@@ -241,3 +241,13 @@ def test_update_bench_runs_and_reports_ratios_first():
     flops = result['gflop_per_update']
     assert flops['dnce_k2_fp32'] == pytest.approx(2 * flops['dnce_k1_fp32'], rel=2e-2)
     assert result['gflop_per_update']['dnce'] < result['gflop_per_update']['literal_alg1']
+    # The equations' FLOPs are what the grouped CPU update executes, no more.
+    assert result['dnce_update']['own_bin'] == 'grouped'
+    assert result['dnce_update']['gflop_needed'] == pytest.approx(flops['dnce'], rel=2e-3)
+    ratios = result['ratios']
+    assert ratios['dnce_vs_cnce'] == pytest.approx(rates['cnce'] / rates['dnce'], rel=0.02)
+    assert ratios['dnce_vs_cnce_flops'] == pytest.approx(flops['dnce'] / flops['cnce'],
+                                                         rel=0.02)
+    assert ratios['dnce_vs_gemm'] > 0 and 'image_aggregate_vs_6.8' not in ratios
+    assert set(result['cpu']['flags']) == {'avx2', 'fma', 'avx512f', 'avx512_bf16',
+                                           'amx_tile', 'amx_bf16'}

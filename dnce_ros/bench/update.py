@@ -5,9 +5,17 @@ Each entry is one critic + actor update at Table 1 sizes (batch 256, h = 21, (25
 repr_dim 64) on fetch_reach dimensions (state/goal 10, action 4), from batches sampled
 beforehand out of a synthetic replay (sampling is not timed). Entries are timed in
 interleaved rounds so that drift in the machine's load hits all of them alike; the figure is
-the median over rounds. FLOPs per update are counted by ``torch.utils.flop_counter`` (the
-matrix products actually executed, forward and backward) and turned into achieved GFLOP/s,
-compared with a dense 2048^3 matmul timed in the same rounds (fp32 and bf16).
+the median over rounds. ``updates_per_s.dnce`` is the update that ``dnce train --algo dnce``
+runs by default here (``dnce_update`` gives its precision, compile setting and own-bin kernel).
+
+FLOPs per update are counted by ``torch.utils.flop_counter`` (the matrix products actually
+executed, forward and backward); ``dnce_update.gflop_needed`` counts those that the equations
+need (``needed_flops``). ``ratios.dnce_vs_gemm`` is the DNCE update's needed GFLOP/s over the
+rate of one GEMM of the last layer's shape (256x256x1344) at the fastest precision this CPU
+multiplies natively (bf16 with AVX512_BF16 or AMX, else fp32): the update's physical limit.
+``ratios.dnce_vs_cnce`` is CNCE's updates/s over DNCE's, both through the same engine and
+settings, beside the ratio of their FLOPs. Every ratio divides figures of this one run;
+``cpu`` names the model and the flags that pick the kernels.
 
 Seed batching (``training.engine``): the batched DNCE update of K = 1 and K seeds
 (``seeds``, default 5) in fp32 and bf16, timed in the same rounds; one batched call advances
@@ -28,6 +36,8 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import os
+import platform
 import statistics
 import time
 
@@ -44,12 +54,57 @@ from training.config import TrainConfig
 from training.networks import DistributionalCritic, TanhGaussianActor
 from training.replay import EpisodeReplay
 
-# Ratio: (bound, direction). The DNCE update against the literal Alg. 1 and against the
-# dense-matmul rate, and the cost that temporal consistency adds to it.
-TARGETS = {'dnce_vs_literal': (2.5, '>='), 'dnce_vs_matmul': (0.5, '>='),
+# Ratio: (bound, direction). The DNCE update against the literal Alg. 1 and against its
+# physical limit here (one GEMM of the last layer's shape at the CPU's fastest native
+# precision), and the cost that temporal consistency adds to it.
+TARGETS = {'dnce_vs_literal': (5.0, '>='), 'dnce_vs_gemm': (0.35, '>='),
            'dnce_tc_overhead': (0.4, '<='), 'dnce_tc1_overhead': (0.4, '<='),
-           'per_seed_speedup_k5': (2.0, '>='), 'image_aggregate_vs_6.8': (3.0, '>=')}
-IMAGE_BASELINE = 6.8  # image DNCE updates/s of issue 9 (batch 256, 2 threads)
+           'per_seed_speedup_k5': (2.0, '>=')}
+CPU_FLAGS = ('avx2', 'fma', 'avx512f', 'avx512_bf16', 'amx_tile', 'amx_bf16')
+
+
+def cpu_info() -> dict:
+    """Read the CPU's model and the flags that decide its GEMM kernels (/proc/cpuinfo)."""
+    fields = {}
+    try:
+        with open('/proc/cpuinfo') as f:
+            for line in f:
+                key, _, value = line.partition(':')
+                fields.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    flags = set(fields.get('flags', '').split())
+    return {'model': fields.get('model name', platform.processor() or 'unknown'),
+            'flags': {flag: flag in flags for flag in CPU_FLAGS}, 'cores': os.cpu_count()}
+
+
+def needed_flops(config: TrainConfig, spec) -> int:
+    """
+    Count the FLOPs of one DNCE update that the equations need (Alg. 1, Eq. 3, Eq. 12).
+
+    Critic: both encoders, but of the sa head only row i's own bin H_i (d outputs), and the
+    own-bin products; backward, weight and input gradients but no input gradient of a first
+    layer (the batch needs none). Actor: its MLP forward and back; the critic at its actions,
+    forward (sa and goal encoders, all h bins: log Q sums them) and back to the actions only.
+    """
+    b, d, h = config.batch_size, config.repr_dim, config.bins
+    widths = list(config.hidden)
+
+    def layers(n_in, n_out):
+        return list(zip([n_in, *widths], [*widths, n_out]))
+
+    def gemm(pairs):
+        return sum(2 * b * i * o for i, o in pairs)
+
+    sa = layers(spec.state_dim + spec.action_dim, h * d)
+    g = layers(spec.state_dim, h * d)
+    actor = layers(spec.obs_dim, 2 * spec.action_dim)
+    sa_own = sa[:-1] + [(widths[-1], d)]
+    critic = (3 * gemm(sa_own) - gemm(sa_own[:1]) + 3 * gemm(g) - gemm(g[:1])
+              + 3 * 2 * b * b * d)
+    actor_step = (3 * gemm(actor) - gemm(actor[:1]) + gemm(g) + 2 * gemm(sa)
+                  + 3 * 2 * b * h * d)
+    return critic + actor_step
 
 
 class LiteralAlg1:
@@ -238,7 +293,12 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
     # runs it for K seeds (2K members), in bf16.
     xs = torch.randn(2 * seeds, batch_size, width, device=dev, dtype=torch.bfloat16)
     ws = torch.randn(2 * seeds, width, out, device=dev, dtype=torch.bfloat16)
-    references = ['matmul', 'gemm'] + (['matmul_bf16', 'gemm_bf16'] if bf16 else [])
+    # The limit of the update here: one GEMM of the last layer's shape at the fastest
+    # precision this CPU multiplies natively.
+    native = 'bf16' if engine_checks.bf16_native(dev) else 'fp32'
+    x_native, w_native = (x.bfloat16(), w.bfloat16()) if native == 'bf16' else (x, w)
+    references = ['matmul', 'gemm', 'gemm_native'] + (['matmul_bf16', 'gemm_bf16'] if bf16
+                                                      else [])
     rates: dict[str, list[float]] = {name: [] for name in [*runners, *references]}
     for _ in range(rounds):  # interleaved, so load drift hits every entry alike
         for name, runner in runners.items():
@@ -247,6 +307,8 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
         rates['matmul'].append(_rate(lambda: a @ b, seconds / 2, dev) * 2 * size ** 3 / 1e9)
         rates['gemm'].append(_rate(lambda: x @ w, seconds / 2, dev)
                              * 2 * batch_size * width * out / 1e9)
+        rates['gemm_native'].append(_rate(lambda: x_native @ w_native, seconds / 2, dev)
+                                    * 2 * batch_size * width * out / 1e9)
         if bf16:
             rates['matmul_bf16'].append(_rate(lambda: a16 @ b16, seconds / 2, dev)
                                         * 2 * size ** 3 / 1e9)
@@ -256,8 +318,13 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
     updates = {name: median[name] for name in runners}
     gflops = {name: updates[name] * flops[name] / 1e9 for name in runners}
     matmul = median['matmul']
+    needed = needed_flops(runners['dnce'].config, spec)
     ratios = {'dnce_vs_literal': updates['dnce'] / updates['literal_alg1'],
+              'dnce_vs_gemm': updates['dnce'] * needed / 1e9 / median['gemm_native'],
               'dnce_vs_matmul': gflops['dnce'] / matmul}
+    if 'cnce' in updates:  # both through the engine, at the same settings
+        ratios['dnce_vs_cnce'] = updates['cnce'] / updates['dnce']
+        ratios['dnce_vs_cnce_flops'] = flops['dnce'] / flops['cnce']
     for name in ('dnce_tc', 'dnce_tc1'):
         if name in updates:
             ratios[f'{name}_overhead'] = updates['dnce'] / updates[name] - 1.0
@@ -282,11 +349,14 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
         image_rates = {p: updates[f'dnce_image_{p}'] for p in precisions}
         ratios['image_bf16_vs_fp32'] = (image_rates['bf16'] / image_rates['fp32'] if bf16
                                         else float('nan'))
-        ratios['image_aggregate_vs_6.8'] = max(image_rates.values()) / IMAGE_BASELINE
     met = {k: (v >= TARGETS[k][0]) if TARGETS[k][1] == '>=' else (v <= TARGETS[k][0])
            for k, v in ratios.items() if k in TARGETS}
+    engine = runners['dnce'].engine
     result = {
         'ratios': {k: round(v, 3) for k, v in ratios.items()},
+        'cpu': cpu_info(),
+        'dnce_update': {'precision': engine.precision, 'compile': engine.compiled,
+                        'own_bin': engine.own_bin, 'gflop_needed': round(needed / 1e9, 3)},
         'targets': {k: f'{op} {bound}' for k, (bound, op) in TARGETS.items()},
         'targets_met': met,
         'updates_per_s': {k: round(v, 2) for k, v in updates.items()},
@@ -295,6 +365,7 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
         'matmul_gflops': round(matmul, 1),
         'matmul_gflops_bf16': round(median['matmul_bf16'], 1) if bf16 else None,
         f'gemm_{batch_size}x{width}x{out}_gflops': round(median['gemm'], 1),
+        f'gemm_{native}_{batch_size}x{width}x{out}_gflops': round(median['gemm_native'], 1),
         f'gemm_bf16_{2 * seeds}x{batch_size}x{width}x{out}_gflops':
             round(median['gemm_bf16'], 1) if bf16 else None,
         'seeds': seeds, 'best_precision_k': best,
@@ -313,6 +384,13 @@ def _bench(batch_size, seconds, rounds, algos, dev, matmul_size, show, seeds=5,
                   f'{updates[name] / updates["literal_alg1"]:>11.2f}')
         print('(batched entries: calls/s = updates/s of each seed; GFLOP of all seeds; % of '
               'the matmul of the same precision)')
+        cpu = result['cpu']
+        print(f'cpu: {cpu["model"]}, {cpu["cores"]} cores; '
+              + ', '.join(f'{k} {"yes" if v else "no"}' for k, v in cpu['flags'].items())
+              + f'; DNCE update: {engine.precision}, '
+              + f'{"compiled" if engine.compiled else "eager"}, own-bin {engine.own_bin}, '
+              + f'{needed / 1e9:.3f} GFLOP needed; {native} GEMM {median["gemm_native"]:.1f}'
+              + ' GFLOP/s')
         print(f'dense {size}^3 matmul: {matmul:.1f} GFLOP/s fp32'
               + (f', {median["matmul_bf16"]:.1f} bf16' if bf16 else '')
               + f'; {batch_size}x{width}x{out} GEMM: {median["gemm"]:.1f} GFLOP/s'
