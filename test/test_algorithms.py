@@ -251,3 +251,17 @@ def test_update_bench_runs_and_reports_ratios_first():
     assert ratios['dnce_vs_gemm'] > 0 and 'image_aggregate_vs_6.8' not in ratios
     assert set(result['cpu']['flags']) == {'avx2', 'fma', 'avx512f', 'avx512_bf16',
                                            'amx_tile', 'amx_bf16'}
+
+
+def test_the_phase_profile_covers_the_whole_update_and_its_flops():
+    from dnce_ros.bench import update_phases
+    result = update_phases.run(rounds=1, updates=2)
+    assert list(result['phases']) == list(update_phases.PHASES)
+    assert result['update_ms'] == pytest.approx(
+        sum(p['ms'] for p in result['phases'].values()), abs=0.05)
+    needed = result['gflop']
+    assert needed == pytest.approx(sum(p['gflop'] for p in result['phases'].values()), abs=1e-3)
+    spec, config = get_spec('fetch_reach'), TrainConfig(batch_size=256)
+    from dnce_ros.bench.update import needed_flops
+    assert needed == pytest.approx(needed_flops(config, spec) / 1e9, rel=2e-3)
+    assert '| **one update** |' in update_phases.table(result)
