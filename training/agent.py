@@ -186,9 +186,13 @@ class Agent:
         return sample_with_steps(replay, cfg.batch_size, cfg.gamma, rng, max_step,
                                  self.algo.hindsight)
 
-    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+    def act(self, obs: np.ndarray, deterministic: bool, actor=None,
+            generator: torch.Generator | None = None) -> np.ndarray:
         """
         Actions for a batch of observations: the policy mode, or the exploring policy.
+
+        ``actor`` and ``generator`` replace the agent's own (a collector thread acts with a
+        copy of the actor and random numbers of its own while the learner updates).
 
         Exploring is sampling the Gaussian, except for TD3's deterministic actor: uniform
         random actions before its first update (TD3's start steps; ``min_replay`` is
@@ -197,21 +201,23 @@ class Agent:
         random_eps: the sparse reward needs states the near-deterministic policy never
         visits).
         """
+        actor = self.actor if actor is None else actor
+        generator = self.generator if generator is None else generator
         with torch.no_grad():
             obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
             if deterministic:
-                action = self.actor.mode(obs_t)
+                action = actor.mode(obs_t)
             elif self.algo.actor != 'deterministic':
-                action = self.actor.sample(obs_t, self.generator)[0]
+                action = actor.sample(obs_t, generator)[0]
             else:
-                mode = self.actor.mode(obs_t)
+                mode = actor.mode(obs_t)
                 if self.updates == 0:
-                    action = torch.rand(mode.shape, generator=self.generator) * 2 - 1
+                    action = torch.rand(mode.shape, generator=generator) * 2 - 1
                 else:
-                    noise = torch.randn(mode.shape, generator=self.generator)
+                    noise = torch.randn(mode.shape, generator=generator)
                     action = (mode.cpu() + TD3_EXPLORATION_NOISE * noise).clamp(-1.0, 1.0)
-                    uniform = torch.rand(mode.shape, generator=self.generator) * 2 - 1
-                    random_row = torch.rand(mode.shape[:-1] + (1,), generator=self.generator)
+                    uniform = torch.rand(mode.shape, generator=generator) * 2 - 1
+                    random_row = torch.rand(mode.shape[:-1] + (1,), generator=generator)
                     action = torch.where(random_row < HER_RANDOM_ACTION_RATIO, uniform, action)
         return action.cpu().numpy()
 

@@ -100,6 +100,11 @@ class TrainConfig:
         'the dense own-bin kernel): on | off | auto (on a GPU; off on a CPU, where eager is as '
         'fast: docs/RESULTS.md). A compile failure warns once and trains eagerly.',
         choices=('auto', 'on', 'off'), ros=False)
+    collect: str = setting(
+        'sync', 'How dnce train collects: sync (env steps and updates in turn, in the exact '
+        'order of a seeded run) | parallel (a collector thread steps the envs beside the '
+        'learner, the update-to-data ratio held on average; one run per process).',
+        choices=('sync', 'parallel'), ros=False)
     seed_batching: str = setting(
         'auto', 'Seeds (or tasks) of one dnce train process updated in one batched call: on | '
         'off | auto (on a GPU, in bf16, and for cnce; DNCE on a CPU in fp32 updates its seeds '

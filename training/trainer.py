@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sim_bridge import tasks
-from training import engine_checks
+from training import collection, engine_checks
 from training.engine import Engine
 from training.agent import pick_device
 from training.config import TrainConfig
@@ -112,16 +112,25 @@ class _SeedRun:
         self.states = [[self.spec.state_from_obs(o)] for o in self.obs]
         self.actions: list[list] = [[] for _ in self.envs]
 
-    def collect(self) -> None:
-        """One step of every env with the stochastic policy; whole episodes go to replay."""
-        actions = self.core.agent.act(self.obs, deterministic=False)
+    def collect(self, act=None, emit=None) -> None:
+        """
+        One step of every env with the stochastic policy; whole episodes go to replay.
+
+        ``act`` (observations -> actions) and ``emit`` (an episode's states and actions)
+        replace the agent's acting and the replay insert for a collector thread.
+        """
+        actions = (act(self.obs) if act is not None
+                   else self.core.agent.act(self.obs, deterministic=False))
         for i, env in enumerate(self.envs):
             next_obs, _, terminated, truncated, _ = env.step(actions[i])
             self.actions[i].append(actions[i])
             self.states[i].append(self.spec.state_from_obs(next_obs))
             if terminated or truncated:
-                self.core.add_episode(np.array(self.states[i]), np.array(self.actions[i]),
-                                      count_steps=False)
+                episode = np.array(self.states[i]), np.array(self.actions[i])
+                if emit is None:
+                    self.core.add_episode(*episode, count_steps=False)
+                else:
+                    emit(episode)
                 seed = self.config.seed * 100_003 + self.counters['episodes']
                 next_obs, _ = env.reset(seed=seed)
                 self.counters['episodes'] += 1
@@ -237,6 +246,9 @@ def _engine(runs: list[_SeedRun], precision: str):
 def _train(configs: list[TrainConfig], out_dirs: list[Path], resume: bool, device,
            progress: bool) -> list[dict]:
     config = configs[0]
+    if config.collect == 'parallel' and len(configs) > 1:
+        raise ValueError(f'collect=parallel trains one run per process ({len(configs)} '
+                         f'given): use collect=sync for --seeds and --tasks')
     runs = [_SeedRun(c, d, resume, device) for c, d in zip(configs, out_dirs)]
     precision = engine_checks.resolve_precision(getattr(config, 'precision', 'fp32'),
                                                 runs[0].core.agent.device)
@@ -251,8 +263,17 @@ def _train(configs: list[TrainConfig], out_dirs: list[Path], resume: bool, devic
     label = f'{config.algo} {"+".join(names)}' + (f' x{len(runs)} runs' if len(runs) > 1 else '')
     bar = tqdm(total=config.total_env_steps, initial=lead['env_steps'], disable=not progress,
                unit='step', desc=label, mininterval=2.0)
+
+    def stopped(signum: int, env_steps: int) -> TrainingStopped:
+        bar.close()
+        return TrainingStopped(signum, env_steps, [r.core.out_dir for r in runs])
+
     with _stop_requests() as stop:
-        _loop(runs, engine, config, bar, next_eval, stop)
+        if config.collect == 'parallel':
+            collection.loop(runs[0], engine, config, bar, next_eval, stop, _update,
+                            _checkpoint, stopped)
+        else:
+            _loop(runs, engine, config, bar, next_eval, stop)
     bar.close()
     summaries = []
     for run in runs:
