@@ -100,6 +100,20 @@ def test_evaluation_reports_where_full_length_episodes_settle():
     assert result['final_distance'] == pytest.approx(np.mean(ends))
 
 
+def test_evaluation_counts_the_episodes_that_start_at_the_goal():
+    from sim_bridge import tasks
+    from training.evaluation import evaluate
+    env = tasks.make('fetch_push')
+    starts = []
+    for episode in range(30):
+        _, info = env.reset(seed=11 + episode)
+        starts.append(bool(info['is_success']))
+    result = evaluate(env, lambda obs: np.zeros((len(obs), 4)), 30, seed=11)
+    assert result['success_at_start'] == pytest.approx(np.mean(starts))
+    # An arm that does nothing succeeds exactly where the object started at its goal.
+    assert result['success'] >= result['success_at_start']
+
+
 def test_trainer_and_learner_share_one_run_directory_owner(tmp_path):
     from training import learner_core, trainer
     assert trainer.NonFiniteLoss is learner_core.NonFiniteLoss

@@ -14,11 +14,16 @@ def evaluate(env, act: Callable[[np.ndarray], np.ndarray], episodes: int,
     Episodes run their whole length whether or not they succeed (``end_on_success`` false),
     so the final distance is where the policy settles: its precision, which the 5 cm success
     radius does not show. Reported as mean, median and 90th percentile over the episodes.
+
+    ``success_at_start`` is the share of episodes that met the success test at step 0 (for
+    the object tasks: the object started within the radius of its goal), which count as
+    successes with no action: a success rate near it tells luck, not a push.
     """
-    successes, steps_to_goal, final_distance = [], [], []
+    successes, steps_to_goal, final_distance, at_start = [], [], [], []
     for episode in range(episodes):
         obs, info = env.reset(seed=seed + episode)
         first_success = 0 if info['is_success'] else None
+        at_start.append(first_success == 0)
         step, done = 0, False
         while not done:
             obs, _, terminated, truncated, info = env.step(act(obs[None])[0])
@@ -31,6 +36,7 @@ def evaluate(env, act: Callable[[np.ndarray], np.ndarray], episodes: int,
             steps_to_goal.append(first_success)
         final_distance.append(env.goal_distance())
     return {'success': float(np.mean(successes)),
+            'success_at_start': float(np.mean(at_start)),
             'steps_to_goal': float(np.mean(steps_to_goal)) if steps_to_goal else float('nan'),
             'final_distance': float(np.mean(final_distance)),
             'final_distance_median': float(np.median(final_distance)),
