@@ -2,17 +2,18 @@
 The ``dnce`` command: work without ROS tooling.
 
 One module per subcommand (train, eval, demo, learn, record, export, bench, experiment,
-forecast, baseline); each imports what it needs only when it runs.
+forecast, baseline, campaign); each imports what it needs only when it runs.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 
-from dnce_ros.cli import (baseline, bench, demo, eval, experiment, export, forecast, learn,
-                          record, train)
+from dnce_ros.cli import (baseline, bench, campaign, demo, eval, experiment, export, forecast,
+                          learn, record, train)
 
-SUBCOMMANDS = (train, eval, demo, learn, record, export, bench, experiment, forecast, baseline)
+SUBCOMMANDS = (train, eval, demo, learn, record, export, bench, experiment, forecast, baseline,
+               campaign)
 
 
 def build_parser() -> argparse.ArgumentParser:
