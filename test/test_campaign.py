@@ -2,6 +2,8 @@
 import json
 import shlex
 
+import pytest
+
 from dnce_ros.cli.main import main
 from training import checkpoint
 from training.config import TrainConfig
@@ -53,3 +55,28 @@ def test_a_damaged_run_is_reported_by_path_and_the_others_still_listed(tmp_path,
 def test_no_runs_is_said_not_raised(tmp_path, capsys):
     assert main(['campaign', str(tmp_path)]) == 0
     assert 'no campaign runs under' in capsys.readouterr().out
+
+
+def test_a_resume_that_changes_what_the_networks_learn_is_refused_naming_the_field(tmp_path):
+    from training.checkpoint import CheckpointError
+    train(TrainConfig(**{**TINY, 'total_env_steps': 200}), tmp_path, progress=False)
+    changed = TrainConfig(**{**TINY, 'total_env_steps': 300, 'batch_size': 32,
+                             'learning_rate': 1e-3})
+    with pytest.raises(CheckpointError, match=r"batch_size=16, learning_rate=0\.0003; this "
+                       r"resume asks for batch_size=32, learning_rate=0\.001.*may change only "
+                       r"total_env_steps"):
+        train(changed, tmp_path, resume=True, progress=False)
+    # The budget, the update-to-data ratio and how the update runs may change.
+    allowed = TrainConfig(**{**TINY, 'total_env_steps': 300, 'updates_per_env_step': 0.5,
+                             'metrics_every': 1, 'collect': 'parallel', 'eval_episodes': 2})
+    assert train(allowed, tmp_path, resume=True, progress=False)['env_steps'] == 300
+
+
+def test_the_cli_refuses_such_a_resume_with_exit_2_and_no_traceback(tmp_path, capsys):
+    train(TrainConfig(**{**TINY, 'total_env_steps': 200}), tmp_path, progress=False)
+    code = main(['train', '--task', 'fetch_reach', '--steps', '300', '--min-replay', '200',
+                 '--num-envs', '2', '--batch-size', '16', '--hidden', '64', '64', '--repr-dim',
+                 '8', '--bins', '5', '--replay-capacity', '5000', '--eval-every', '200',
+                 '--eval-episodes', '1', '--quiet', '--resume', '--out', str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and 'hidden=[32, 32]; this resume asks for hidden=[64, 64]' in err

@@ -47,6 +47,13 @@ def setting(default, doc: str, *, low=None, high=None, low_open: bool = False,
     return dataclasses.field(default=default, metadata=metadata)
 
 
+# What a resumed run may change: its budget, its update-to-data ratio, how the update runs
+# (precision, compile, seed batching, collection, metric reads) and how it is evaluated.
+# Everything else shapes what the networks learn, and a resume that changes it is refused.
+RESUMABLE_FIELDS = ('total_env_steps', 'updates_per_env_step', 'precision', 'compile',
+                    'seed_batching', 'collect', 'metrics_every', 'eval_every', 'eval_episodes')
+
+
 @dataclasses.dataclass
 class TrainConfig:
     """Hyper-parameters of one training run (paper Table 1 as defaults)."""

@@ -19,6 +19,7 @@ transition ingested.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 import time
@@ -32,7 +33,7 @@ import torch
 from sim_bridge import tasks
 from training import checkpoint
 from training.agent import Agent, pick_device
-from training.config import TrainConfig
+from training.config import RESUMABLE_FIELDS, TrainConfig
 from training.replay import EpisodeReplay
 
 CHECKPOINT = 'checkpoint.safetensors'
@@ -245,6 +246,7 @@ class LearnerCore:
         if meta.get('task') not in (None, self.spec.name):
             raise checkpoint.CheckpointError(
                 f'{path} was trained on task {meta["task"]!r}, not {self.spec.name!r}')
+        self._check_resumable(path, meta.get('config') or {})
         checkpoint.load_into(tensors, self.modules(), self.optimizers())
         self.counters.update(meta.get('counters', {}))
         if 'rng' in meta:
@@ -265,6 +267,19 @@ class LearnerCore:
             self.rows = read_progress(progress)
         self.resumed_from = {'path': str(path), **self.counters,
                              'replay_transitions': self.replay.num_transitions}
+
+    def _check_resumable(self, path: Path, saved: dict) -> None:
+        """Refuse a resume that changes a setting other than ``RESUMABLE_FIELDS``, naming it."""
+        now = json.loads(json.dumps(self.config.to_dict()))  # as the checkpoint stores it
+        differing = sorted(k for k in saved.keys() & now.keys()
+                           if k not in RESUMABLE_FIELDS and saved[k] != now[k])
+        if differing:
+            raise checkpoint.CheckpointError(
+                f'{path} was trained with '
+                + ', '.join(f'{k}={saved[k]!r}' for k in differing) + '; this resume asks for '
+                + ', '.join(f'{k}={now[k]!r}' for k in differing) + '. A resume may change '
+                f'only {", ".join(RESUMABLE_FIELDS)}: pass the checkpoint\'s values (`dnce '
+                f'campaign` prints its command), or train afresh in another directory')
 
     # -- evaluation -----------------------------------------------------------------------
     def due_for_eval(self) -> bool:
