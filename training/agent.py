@@ -29,7 +29,7 @@ from sim_bridge.tasks import TaskSpec
 from training import algorithms, losses, quantities
 from training.config import TrainConfig
 from training.engine import Engine
-from training.engine_checks import ENGINE_FAMILIES, resolve_compile, resolve_precision
+from training.engine_checks import ENGINE_FAMILIES, resolve_precision
 from training.networks import (AtariTorso, DistributionalCritic, LogAlpha, TanhGaussianActor,
                                TwinCritic, TwinQ, squashed_gaussian)
 from training.replay import EpisodeReplay
@@ -290,8 +290,7 @@ class Agent:
                            f'(missing {sorted(missing)})')
         if self.algo.family in ENGINE_FAMILIES:
             if self.engine is None:
-                Engine([self], self.precision,
-                       compile=resolve_compile(self.config.compile, self.device))
+                Engine([self], self.precision)
             if self.engine.k > 1:
                 raise RuntimeError("this agent is one seed of a batched engine: update the "
                                    "engine with every seed's batch")

@@ -34,7 +34,8 @@ from torch.nn import functional as F
 
 from training import losses, quantities
 from training.algorithms import TARGET_ENTROPY
-from training.engine_checks import ENGINE_FAMILIES, keep_freed_memory, resolve_precision
+from training.engine_checks import (ENGINE_FAMILIES, keep_freed_memory, resolve_compile,
+                                    resolve_precision)
 from training.networks import (LOG_STD_MAX, LOG_STD_MIN, DistributionalCritic,
                                squashed_gaussian)
 from training.own_bin import own_bin_head
@@ -87,7 +88,7 @@ class Engine:
     """Update K agents (same config, their own seeds and batches) together; see above."""
 
     def __init__(self, agents: list, precision: str = 'fp32', own_bin: str = 'auto',
-                 compile: bool = False):
+                 compile: bool | None = None):
         self.agents, self.k = list(agents), len(agents)
         first = self.agents[0]
         self.config, self.spec, self.device = first.config, first.spec, first.device
@@ -102,6 +103,8 @@ class Engine:
         self.family, self.consistency = first.algo.family, first.algo.consistency
         self.dtype = _DTYPES[resolve_precision(precision, self.device)]
         self.precision = 'bf16' if self.dtype == torch.bfloat16 else 'fp32'
+        if compile is None:  # the agents' own setting (config.compile)
+            compile = resolve_compile(self.config.compile, self.device)
         # Compiled, the own-bin logits are dense: the grouped kernel's shapes follow the bins.
         self.own_bin = 'dense' if compile else own_bin_kernel(own_bin, self.device, self.dtype)
         self.compiled = compile
@@ -347,8 +350,16 @@ class Engine:
         return losses.temporal_consistency_loss(own_logits, target.view(k, -1), valid)
 
     def _step(self, optimizer, loss, compute, params, torso_params, metrics: bool):
+        """One Adam step on ``loss`` (summed over seeds); each seed's gradient norm if asked."""
+        self._gradients(loss, compute, params, torso_params)
+        norms = self._grad_norms(params, torso_params) if metrics else None
+        self._apply(optimizer, compute, params, torso_params)
+        return norms
+
+    @staticmethod
+    def _gradients(loss, compute, params, torso_params) -> None:
         """
-        One Adam step on ``loss`` (summed over seeds); each seed's gradient norm if asked.
+        Give ``params`` the gradients of ``loss`` (summed over seeds).
 
         Gradients come for the tensors the GEMMs read (the bf16 copies in bf16) and reach
         Adam in fp32; the seeds share no parameter, so each gets its own gradient.
@@ -358,22 +369,24 @@ class Engine:
             # Fused Adam (torch 2.13, CPU) reads a strided gradient as if it were dense; the
             # stacks' (in, out) layout gives contiguous ones, and this keeps it so.
             param.grad = grad.to(param.dtype).contiguous()
-        norms = None
-        if metrics:
-            # vector_norm reduces in one pass; pow(2).sum would write a gradient-sized
-            # temporary.
-            member = torch.stack([torch.linalg.vector_norm(p.grad.flatten(1), dim=1)
-                                  for p in params]).square().sum(0)
-            if len(member) > self.k:  # the critic: sa- and g-encoder members of each seed
-                member = member[:self.k] + member[self.k:]
-            for p in torso_params:
-                member = member + p.grad.square().sum()
-            norms = member.sqrt()
+
+    def _grad_norms(self, params, torso_params) -> torch.Tensor:
+        """Each seed's gradient norm (K,)."""
+        # vector_norm reduces in one pass; pow(2).sum would write a gradient-sized temporary.
+        member = torch.stack([torch.linalg.vector_norm(p.grad.flatten(1), dim=1)
+                              for p in params]).square().sum(0)
+        if len(member) > self.k:  # the critic: sa- and g-encoder members of each seed
+            member = member[:self.k] + member[self.k:]
+        for p in torso_params:
+            member = member + p.grad.square().sum()
+        return member.sqrt()
+
+    def _apply(self, optimizer, compute, params, torso_params) -> None:
+        """Step ``optimizer`` on the gradients, drop them, re-cast the compute copies."""
         optimizer.step()
         for param in params + torso_params:
             param.grad = None
         self._refresh(compute, params)
-        return norms
 
     # -- the two losses (pure functions of the weights and the batch: what compiles) --------
     def _critic_loss(self, b, critic_weights):

@@ -238,9 +238,7 @@ def _engine(runs: list[_SeedRun], precision: str):
     if not engine_checks.batching_pays(config.seed_batching, len(runs), precision,
                                        runs[0].core.agent.device, family):
         return None
-    return Engine([r.core.agent for r in runs], precision,
-                  compile=engine_checks.resolve_compile(config.compile,
-                                                        runs[0].core.agent.device))
+    return Engine([r.core.agent for r in runs], precision)
 
 
 def _train(configs: list[TrainConfig], out_dirs: list[Path], resume: bool, device,

@@ -30,19 +30,6 @@ PHASES = ('batch to tensors', 'critic forward', 'critic backward', 'critic Adam'
           'actor forward', 'actor backward', 'actor Adam', 'metrics')
 
 
-def _descend(optimizer, loss, compute, params):
-    grads = torch.autograd.grad(loss.sum(), compute)
-    for param, grad in zip(params, grads):
-        param.grad = grad.contiguous()
-    return optimizer
-
-
-def _step(optimizer, params):
-    optimizer.step()
-    for param in params:
-        param.grad = None
-
-
 def _one_update(engine, agent, batch, count: bool = False) -> tuple[list[float], list[int]]:
     """
     Run Engine.update's steps one by one; return each phase's seconds, or its FLOPs.
@@ -63,14 +50,13 @@ def _one_update(engine, agent, batch, count: bool = False) -> tuple[list[float],
     critic, actor = engine._critic_compute, engine._actor_compute
     b = timed(lambda: engine._tensors([batch]))
     loss, logits, _ = timed(lambda: engine._critic_loss(b, critic))
-    timed(lambda: _descend(engine.critic_optimizer, loss, critic, engine.critic_params))
-    timed(lambda: _step(engine.critic_optimizer, engine.critic_params))
+    timed(lambda: engine._gradients(loss, critic, engine.critic_params, []))
+    timed(lambda: engine._apply(engine.critic_optimizer, critic, engine.critic_params, []))
     swap = (torch.rand(cfg.batch_size, generator=agent.generator) < 0.5)[None]
     noise = torch.randn((cfg.batch_size, engine.action_dim), generator=agent.generator)[None]
     actor_loss, _ = timed(lambda: engine._actor_loss(b, swap, noise, cfg.alpha, actor, critic))
-    timed(lambda: _descend(engine.actor_optimizer, actor_loss, actor,
-                           engine.actor_params))
-    timed(lambda: _step(engine.actor_optimizer, engine.actor_params))
+    timed(lambda: engine._gradients(actor_loss, actor, engine.actor_params, []))
+    timed(lambda: engine._apply(engine.actor_optimizer, actor, engine.actor_params, []))
     rows = torch.arange(cfg.batch_size)
     timed(lambda: torch.stack([loss.detach(), (logits.argmax(-1) == rows).float().mean(-1),
                                actor_loss.detach()]).tolist())
