@@ -282,3 +282,25 @@ def test_success_figure_plots_each_cell_against_env_steps_and_wall_clock(tmp_pat
         np.testing.assert_allclose(line.get_xdata(), x)
         np.testing.assert_allclose(line.get_ydata(), [0.1, 0.5])
     assert 'wall-clock' in wall_ax.get_xlabel()
+
+
+def test_aggregating_measures_without_their_runs_keeps_the_drawn_figure(tmp_path):
+    exp = grid.get('fig6')
+    drawn = tmp_path / 'fig6.png'
+    drawn.write_bytes(b'the curves drawn when the runs were there')
+    runs = [{'run': str(tmp_path / 'runs' / 'gone' / 'seed0')}]
+    written = figures.figures_success(exp, tmp_path, {exp.cells[0]: runs}, tmp_path, 10000)
+    assert drawn.read_bytes() == b'the curves drawn when the runs were there'
+    assert len(written) == 1 and 'kept' in written[0] and 'progress.csv' in written[0]
+
+
+def test_fig6_judges_its_exception_on_fetch_reach_and_its_claim_elsewhere():
+    from training.experiments.runner import _verdicts
+    exp = grid.get('fig6')
+    measured = {'success': 1.0, 'episodes': 50, 'arrays': {'last_evals': [1.0, 1.0, 1.0]}}
+    records = {c: [dict(measured, seed=s) for s in range(5)] for c in exp.cells
+               if c.task in ('fetch_reach', 'fetch_push')}
+    rows = {(r['task'], r['relation']): r['verdict'] for r in _verdicts(exp, records, [])}
+    # Equal success on both tasks: the exception holds on fetch_reach, the claim fails on push.
+    assert rows == {('fetch_reach', 'equal'): 'reproduced',
+                    ('fetch_push', 'greater'): 'partial'}

@@ -180,6 +180,12 @@ def figures_success(exp, out, records, root, steps) -> list[str]:
         for ax, along in zip(axes[:, column], (np.array(x), wall)):
             line, = ax.plot(along, mean, style, label=label, marker='o', markersize=2)
             ax.fill_between(along, low, high, alpha=0.15, color=line.get_color())
+    if not seeds_in_panel:
+        # Aggregating committed measures without their runs (their progress.csv): an empty
+        # plot would replace the curves drawn when the runs were there.
+        plt.close(fig)
+        return [f'{out / exp.name}.png kept: no run under {Path(root) / "runs"} has a '
+                'progress.csv']
     partial = steps < exp.paper_steps
     for column, (task, variant) in enumerate(panels):
         label = ','.join(f'{k}={v}' for k, v in variant)

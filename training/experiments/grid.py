@@ -45,6 +45,19 @@ FETCH_REACH_CLAIMS = (
     Claim('distance_classifier', 'random_actor', 'equal', 'Fig. 3: the distance classifier fails'))
 
 
+# The tasks App. D.1 names as the exception of "DNCE outperforms these baselines in all but
+# the easiest tasks (fetch_reach, fetch_reach_image)".
+EASIEST_TASKS = ('fetch_reach', 'fetch_reach_image')
+MANIPULATION_TASKS = ('fetch_push', 'sawyer_push', 'sawyer_bin')
+
+
+FIG6_CLAIMS = (
+    Claim('dnce', 'td3_her', 'greater', 'Fig. 6: DNCE beats TD3+HER on the manipulation tasks',
+          tasks=MANIPULATION_TASKS),
+    Claim('dnce', 'td3_her', 'equal', 'Fig. 6: but not on the easiest tasks: on par',
+          tasks=EASIEST_TASKS))
+
+
 @dataclasses.dataclass(frozen=True)
 class Cell:
     """One (task, variant, algorithm) of a grid, run for every seed."""
@@ -134,7 +147,9 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                'a2 whenever p < gamma; regret of a1 = gamma(gamma-p)/(1-gamma) (88.1 at p=0.1)',
                _cells([('toy_trap', (('p', p),)) for p in P_GRID],
                       ('mc_regression', 'distance_classifier', 'cnce', 'dnce'), TOY),
-               steps=4000, paper_steps=0, measure='prop1'),
+               steps=4000, paper_steps=0, measure='prop1',
+               claims=(Claim('dnce', 'mc_regression', 'greater', "Prop. 1: DNCE's policy "
+                             "reaches the goal more often than MC regression's"),)),
     Experiment('prop2', 'Prop. 2 (Fig. 1b)',
                'toy_chain: MC regression learns d(1,2) = d(2,6) = 1 but d(1,6) = '
                '(2p^2+3(1-p))/(p^2+1-p) > 2: the triangle inequality fails',
@@ -158,7 +173,8 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                'TD3+HER and GCSL: the budget at which the baselines can be judged',
                _cells([('fetch_reach', ())], ALL_ALGOS + ('td3_her', 'gcsl'), CONVERGED),
                steps=30_000, paper_steps=1_000_000, measure='success',
-               claims=FETCH_REACH_CLAIMS),
+               claims=FETCH_REACH_CLAIMS + FIG6_CLAIMS[1:]
+               + (Claim('dnce', 'gcsl', 'greater', 'Fig. 7: DNCE beats GCSL'),)),
     Experiment('predictions', 'Figs. 5, 13',
                'Eq. 6-normalised DNCE predictions peak at the true offset (clear diagonal in '
                'the confusion matrix over 1000 states); reliability and ECE are ours',
@@ -193,13 +209,15 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                _cells([(t, ()) for t in ('fetch_reach', 'fetch_push', 'sawyer_push',
                                          'sawyer_bin')], ('dnce', 'td3_her'), MANIPULATION),
                steps=500_000, paper_steps=1_000_000, measure='success',
-               claims=(Claim('dnce', 'td3_her', 'greater'),)),
+               claims=FIG6_CLAIMS),
     Experiment('fig7', 'Fig. 7 (App. D.1)',
                'DNCE beats goal-conditioned supervised learning (GCSL) on most tasks',
                _cells([(t, ()) for t in ('fetch_reach', 'fetch_push', 'sawyer_push',
                                          'sawyer_bin')], ('dnce', 'gcsl'), MANIPULATION),
                steps=500_000, paper_steps=1_000_000, measure='success',
-               claims=(Claim('dnce', 'gcsl', 'greater'),)),
+               # "in a majority of the tasks": judged task by task, the majority counted over
+               # the panels' verdicts.
+               claims=(Claim('dnce', 'gcsl', 'greater', 'Fig. 7: DNCE beats GCSL'),)),
     Experiment('fig9', 'Fig. 9',
                'fetch_push: the last-layer ensemble is +10 % over CNCE, DNCE +7 % over the '
                'ensemble, DNCE + consistency +15 % over the ensemble',

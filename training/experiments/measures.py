@@ -52,6 +52,9 @@ def evaluate(agent, task: str, episodes: int, seed: int = 77_000) -> dict:
 
 
 # -- measures --------------------------------------------------------------------------------
+PROP1_EPISODES = 100
+
+
 def measure_prop1(directory: Path, cell: Cell, config, out: Path) -> dict:
     """Measure the action at state 1 toward goal 4, success (100 episodes) and exact regret."""
     from sim_bridge import tasks
@@ -64,7 +67,8 @@ def measure_prop1(directory: Path, cell: Cell, config, out: Path) -> dict:
     q = toy.optimal_q(toy.goal_state)[toy.start_state]
     p = dict(cell.variant).get('p', toy.p)
     return {'picks_a2': float(action == 1),
-            'success': evaluate(agent, config.task, 100)['success'],
+            'success': evaluate(agent, config.task, PROP1_EPISODES)['success'],
+            'episodes': PROP1_EPISODES,
             'regret': float(q.max() - q[action]),
             'regret_a1_exact': quantities.trap_regret(p, config.gamma)}
 

@@ -413,7 +413,7 @@ def _verdicts(exp: Experiment, records: dict, floors: list[dict]) -> list[dict]:
                       None)
         floor = random['success'] if random else 0.0
         for claim in exp.claims:
-            if claim.a not in cells and claim.b not in cells:
+            if not claim.applies_to(task) or (claim.a not in cells and claim.b not in cells):
                 continue
             a = _side(cells.get(claim.a, []), exp.measure)
             if claim.b == 'random_actor' and random is not None:

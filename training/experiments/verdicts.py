@@ -38,6 +38,12 @@ class Claim:
     b: str
     relation: str        # 'greater' | 'equal'
     text: str = ''
+    # The task panels the claim is about; () for every panel that has both sides (the paper's
+    # "all but the easiest tasks" is two claims: 'greater' on the others, 'equal' on those).
+    tasks: tuple[str, ...] = ()
+
+    def applies_to(self, task: str) -> bool:
+        return not self.tasks or task in self.tasks
 
     def __post_init__(self):
         if self.relation not in ('greater', 'equal'):
