@@ -36,13 +36,16 @@ ALL_ALGOS = ('dnce', 'cnce', 'mc_regression', 'distance_classifier', 'c_learning
              'dnce_tc1', 'ensemble')
 
 
+FIG11_CLAIMS = (Claim('dnce_tc1', 'dnce', 'equal', 'Fig. 11: 1-step consistency does not help'),
+                Claim('dnce_tc', 'dnce', 'greater', 'Fig. 11: multi-step consistency helps'))
 # What the fetch_reach grids judge, at either budget.
 FETCH_REACH_CLAIMS = (
     Claim('dnce', 'cnce', 'equal', 'Fig. 4: DNCE on par with CNCE'),
     Claim('dnce', 'c_learning', 'equal', 'Fig. 4: DNCE on par with C-learning'),
     Claim('mc_regression', 'random_actor', 'greater',
           'Fig. 3: MC regression succeeds at fetch_reach'),
-    Claim('distance_classifier', 'random_actor', 'equal', 'Fig. 3: the distance classifier fails'))
+    Claim('distance_classifier', 'random_actor', 'equal', 'Fig. 3: the distance classifier fails'),
+    *FIG11_CLAIMS)
 
 
 # The tasks App. D.1 names as the exception of "DNCE outperforms these baselines in all but
@@ -231,7 +234,7 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                _cells([('fetch_push', ()), ('sawyer_push', ())],
                       ('dnce', 'dnce_tc1', 'dnce_tc'), MANIPULATION),
                steps=500_000, paper_steps=1_000_000, measure='success',
-               claims=(Claim('dnce_tc1', 'dnce', 'equal'), Claim('dnce_tc', 'dnce', 'greater'))),
+               claims=FIG11_CLAIMS),
     Experiment('fig12', 'Fig. 12',
                'sawyer_push: 11, 21, 51 or 101 bins perform alike',
                tuple(Cell('sawyer_push', 'dnce', (),
