@@ -71,3 +71,18 @@ def test_a_cost_claim_holds_within_ten_percent_of_the_paper_ratio():
     slower = compare_cost('speed', 1.0, 3.0)
     assert slower['verdict'] == 'contradicted' and slower['relative_difference'] == 2.0
     assert compare_cost('speed', 1.0, float('nan'))['verdict'] == 'not run'
+
+
+def test_a_value_claim_needs_its_bayes_optimum_inside_the_ci_to_be_judged():
+    from training.experiments.verdicts import ValueClaim, compare_value
+    claim = ValueClaim('mc_regression', 'triangle_gap', 'triangle_gap_exact')
+    above, below = [0.9, 1.0, 1.1, 0.95, 1.05], [-0.9, -1.0, -1.1, -0.95, -1.05]
+    assert compare_value(claim, above, exact=1.0)['verdict'] == 'reproduced'
+    assert compare_value(claim, below, exact=-1.0)['verdict'] == 'contradicted'
+    # The estimate has not reached the exact value: its sign says nothing yet.
+    assert compare_value(claim, below, exact=1.0)['verdict'] == 'partial'
+    assert compare_value(claim, above, exact=None)['verdict'] == 'partial'
+    assert compare_value(claim, [-0.5, 0.5, 0.1, -0.1, 0.0], exact=0.0)['verdict'] == 'partial'
+    assert compare_value(claim, [], exact=1.0)['verdict'] == 'not run'
+    low, high = compare_value(claim, above, exact=1.0)['difference_ci']
+    assert 0.9 <= low < 1.0 < high <= 1.1

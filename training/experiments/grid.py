@@ -11,7 +11,7 @@ import dataclasses
 import hashlib
 import json
 
-from training.experiments.verdicts import Claim
+from training.experiments.verdicts import Claim, ValueClaim
 
 # Small networks for the 4- and 6-state toy MDPs: each episode has one decision (state 1),
 # so a small entropy bonus (alpha) keeps both actions in the data; without it every
@@ -93,6 +93,9 @@ class Experiment:
     # The paper's claims that the aggregate judges by the verdict rule (``verdicts``), in
     # each task panel that has both sides; b may be 'random_actor' (the measured floor).
     claims: tuple[Claim, ...] = ()
+    # Claims about one measured quantity of one algorithm (``verdicts.compare_value``), in
+    # every cell of that algorithm.
+    value_claims: tuple[ValueClaim, ...] = ()
 
     def only_tasks(self, task_names) -> 'Experiment':
         """
@@ -158,7 +161,10 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                '(2p^2+3(1-p))/(p^2+1-p) > 2: the triangle inequality fails',
                _cells([('toy_chain', (('p', p), ('end_at_goal', True))) for p in P_GRID],
                       ('mc_regression', 'dnce'), TOY),
-               steps=2000, paper_steps=0, measure='prop2'),
+               steps=2000, paper_steps=0, measure='prop2',
+               value_claims=(ValueClaim('mc_regression', 'triangle_gap', 'triangle_gap_exact',
+                                        'Prop. 2: the trained MC distance violates the '
+                                        'triangle inequality'),)),
     Experiment('maze', 'Fig. 10',
                'maze2d_stochastic: DNCE succeeds >= 20 points more often than MC regression',
                _cells([('maze2d_stochastic', ())], ('dnce', 'mc_regression'), REDUCED),

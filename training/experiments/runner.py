@@ -23,7 +23,7 @@ from training.experiments.grid import Cell, Experiment, run_config
 from training.experiments.measures import MEASURES
 from training.experiments.figures import FIGURES
 from training.experiments.stats import cell_stats
-from training.experiments.verdicts import Side, compare
+from training.experiments.verdicts import Side, compare, compare_value
 
 CSV_COLUMNS = ('experiment', 'task', 'variant', 'algo', 'metric', 'mean', 'ci95_low',
                'ci95_high', 'ci95_half', 'seeds', 'seeds_expected', 'complete')
@@ -343,7 +343,7 @@ def aggregate(exp: Experiment, root: str | Path, seeds: list[int] | None = None,
     floors = _floor_rows(exp, root, records)
     if floors:
         _write_csv(out / 'floors.csv', FLOOR_COLUMNS, floors)
-    verdicts = _verdicts(exp, records, floors)
+    verdicts = _verdicts(exp, records, floors) + _value_verdicts(exp, records)
     if verdicts:
         _write_csv(out / 'verdicts.csv', VERDICT_COLUMNS, verdicts)
     figures = []
@@ -400,6 +400,22 @@ def _side(runs, measure: str) -> Side:
                 tuple(int(r.get('episodes', 50)) for r in kept),
                 tuple(tuple(r.get('arrays', {}).get('last_evals', ())) for r in kept)
                 if all('last_evals' in r.get('arrays', {}) for r in kept) else ())
+
+
+def _value_verdicts(exp: Experiment, records: dict) -> list[dict]:
+    """Each ValueClaim of ``exp`` judged in every cell of its algorithm."""
+    rows = []
+    for claim in exp.value_claims:
+        for cell, runs in records.items():
+            if cell.algo != claim.algo:
+                continue
+            exact = [r[claim.exact] for r in runs if claim.exact in r]
+            result = compare_value(claim, [r.get(claim.measure) for r in runs],
+                                   sum(exact) / len(exact) if exact else None)
+            ci = result.get('difference_ci', (math.nan,) * 2)
+            rows.append({**result, 'task': cell.task, 'variant': cell.variant_label,
+                         'ci95_low': ci[0], 'ci95_high': ci[1]})
+    return rows
 
 
 def _verdicts(exp: Experiment, records: dict, floors: list[dict]) -> list[dict]:

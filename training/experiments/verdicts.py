@@ -142,6 +142,48 @@ def compare(claim: Claim, a: Side, b: Side, floor: float) -> dict:
     return {**out, 'verdict': verdict}
 
 
+@dataclasses.dataclass(frozen=True)
+class ValueClaim:
+    """
+    The paper says a measured quantity ``measure`` of ``algo`` is above zero (``greater``).
+
+    Prop. 2: the MC distance's triangle gap d(1,6) - d(1,2) - d(2,6) > 0. ``exact`` names the
+    measure that holds the quantity's Bayes-optimal value for each run ('' when unknown).
+    """
+
+    algo: str
+    measure: str
+    exact: str = ''
+    text: str = ''
+
+
+def compare_value(claim: ValueClaim, values, exact=None) -> dict:
+    """
+    Judge a ValueClaim by the rule of a difference, with zero as the other side.
+
+    The CI is a bootstrap of the mean over seeds (the unit). In place of "levelled off", the
+    budget condition of an estimator with a known Bayes optimum: the exact value lies inside
+    that CI (the estimate has reached its target). "reproduced": the CI above 0 at such a
+    budget; "contradicted": below 0 at such a budget; "partial" otherwise; "not run": no seed.
+    """
+    values = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    out = {'claim': claim.text or f'{claim.algo} {claim.measure} > 0', 'a': claim.algo,
+           'b': '0', 'relation': 'greater', 'seeds_a': len(values)}
+    if not values:
+        return {**out, 'verdict': 'not run'}
+    low, high = bootstrap_difference(values, [0.0])
+    out.update({'difference': float(np.mean(values)), 'difference_ci': (low, high)})
+    converged = exact is not None and low <= float(exact) <= high
+    out['levelled_a'] = converged
+    if converged and low > 0:
+        verdict = 'reproduced'
+    elif converged and high < 0:
+        verdict = 'contradicted'
+    else:
+        verdict = 'partial'
+    return {**out, 'verdict': verdict}
+
+
 COST_TOLERANCE = 0.1    # a cost claim holds when the measured ratio is within 10 % of it
 
 
