@@ -59,7 +59,7 @@ def test_each_verdict_follows_from_the_numbers(claim, a, b, verdict):
 
 def test_unknown_curves_are_never_levelled_and_a_bad_relation_is_refused():
     assert not Side((0.9,), (50,)).levelled
-    with pytest.raises(ValueError, match="'greater' or 'equal'"):
+    with pytest.raises(ValueError, match="'greater', 'less' or 'equal'"):
         Claim('a', 'b', 'better')
 
 
@@ -86,3 +86,15 @@ def test_a_value_claim_needs_its_bayes_optimum_inside_the_ci_to_be_judged():
     assert compare_value(claim, [], exact=1.0)['verdict'] == 'not run'
     low, high = compare_value(claim, above, exact=1.0)['difference_ci']
     assert 0.9 <= low < 1.0 < high <= 1.1
+
+
+def test_a_claim_on_another_measure_compares_its_values_and_has_no_floor():
+    lower, higher = side([-5.0, -5.2, -4.9, -5.1, -5.0]), side([0.1, 0.0, 0.2, 0.1, 0.05])
+    claim = Claim('dnce', 'cnce', 'less', measure='final_actor_loss')
+    assert compare(claim, lower, higher, floor=0.0)['verdict'] == 'reproduced'
+    assert compare(claim, higher, lower, floor=0.0)['verdict'] == 'contradicted'
+    # Values near 0 are no "floor" outside success rates.
+    near_zero = side([0.001, 0.002, 0.0, 0.001, 0.002])
+    assert compare(Claim('dnce', 'cnce', 'less', measure='final_critic_grad_norm'),
+                   near_zero, side([0.5, 0.6, 0.55, 0.5, 0.6]), floor=0.02)['verdict'] \
+        == 'reproduced'

@@ -181,11 +181,8 @@ def figures_success(exp, out, records, root, steps) -> list[str]:
             line, = ax.plot(along, mean, style, label=label, marker='o', markersize=2)
             ax.fill_between(along, low, high, alpha=0.15, color=line.get_color())
     if not seeds_in_panel:
-        # Aggregating committed measures without their runs (their progress.csv): an empty
-        # plot would replace the curves drawn when the runs were there.
         plt.close(fig)
-        return [f'{out / exp.name}.png kept: no run under {Path(root) / "runs"} has a '
-                'progress.csv']
+        return [_kept(out / f'{exp.name}.png', root)]
     partial = steps < exp.paper_steps
     for column, (task, variant) in enumerate(panels):
         label = ','.join(f'{k}={v}' for k, v in variant)
@@ -252,7 +249,19 @@ def figures_predictions(exp, out, records, root, steps) -> list[str]:
     return written
 
 
+def _has_curves(records) -> bool:
+    return any(Path(r['run'], 'progress.csv').exists() for runs in records.values() for r in runs)
+
+
+def _kept(path: Path, root) -> str:
+    # Aggregating committed measures without their runs (their progress.csv): an empty plot
+    # would replace the curves drawn when the runs were there.
+    return f'{path} kept: no run under {Path(root) / "runs"} has a progress.csv'
+
+
 def figures_optimisation(exp, out, records, root, steps) -> list[str]:
+    if not _has_curves(records):
+        return [_kept(out / 'fig8.png', root)]
     plt = _pyplot()
     fig, axes = plt.subplots(1, len(OPTIMISATION_KEYS), figsize=(16, 3.5))
     for ax, key in zip(axes, OPTIMISATION_KEYS):

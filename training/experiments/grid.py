@@ -38,6 +38,16 @@ ALL_ALGOS = ('dnce', 'cnce', 'mc_regression', 'distance_classifier', 'c_learning
 
 FIG11_CLAIMS = (Claim('dnce_tc1', 'dnce', 'equal', 'Fig. 11: 1-step consistency does not help'),
                 Claim('dnce_tc', 'dnce', 'greater', 'Fig. 11: multi-step consistency helps'))
+# App. D.2's Fig. 8 as the paper states it: critic loss nearly unchanged and critic gradients
+# slightly smaller from CNCE to DNCE; DNCE's actor loss lower, its actor gradients smaller.
+FIG8_CLAIMS = (
+    Claim('dnce', 'cnce', 'equal', 'Fig. 8: critic loss nearly unchanged',
+          measure='final_critic_loss'),
+    Claim('dnce', 'cnce', 'less', 'Fig. 8: critic gradient norm slightly smaller',
+          measure='final_critic_grad_norm'),
+    Claim('dnce', 'cnce', 'less', 'Fig. 8: actor loss lower', measure='final_actor_loss'),
+    Claim('dnce', 'cnce', 'less', 'Fig. 8: actor gradient norm smaller',
+          measure='final_actor_grad_norm'))
 # What the fetch_reach grids judge, at either budget.
 FETCH_REACH_CLAIMS = (
     Claim('dnce', 'cnce', 'equal', 'Fig. 4: DNCE on par with CNCE'),
@@ -192,7 +202,8 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment('optimisation', 'Fig. 8',
                'actor and critic losses and gradient norms of CNCE and DNCE stay stable',
                _cells([('fetch_reach', ())], ('cnce', 'dnce'), REDUCED),
-               steps=8000, paper_steps=1_000_000, measure='optimisation', reduced=True),
+               steps=8000, paper_steps=1_000_000, measure='optimisation', reduced=True,
+               claims=FIG8_CLAIMS),
     # The manipulation figures: Table 1 as it stands (1e4 random steps, one update per
     # step). ``steps`` is the least budget at which the paper's claims can be judged; even that
     # is hours of a GPU per cell, so on a 2-core machine these run as resumable segments.

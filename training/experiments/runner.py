@@ -394,12 +394,14 @@ def _floor_rows(exp: Experiment, root: Path, records: dict) -> list[dict]:
     return rows
 
 
-def _side(runs, measure: str) -> Side:
-    kept = [r for r in runs if r.get('success') is not None]
-    return Side(tuple(float(r['success']) for r in kept),
-                tuple(int(r.get('episodes', 50)) for r in kept),
-                tuple(tuple(r.get('arrays', {}).get('last_evals', ())) for r in kept)
-                if all('last_evals' in r.get('arrays', {}) for r in kept) else ())
+def _side(runs, key: str = 'success') -> Side:
+    """The seeds' values of ``key`` (success, or a Fig. 8 measure); last evals for success."""
+    kept = [r for r in runs if r.get(key) is not None]
+    last = (tuple(tuple(r.get('arrays', {}).get('last_evals', ())) for r in kept)
+            if key == 'success' and all('last_evals' in r.get('arrays', {}) for r in kept)
+            else ())
+    return Side(tuple(float(r[key]) for r in kept),
+                tuple(int(r.get('episodes', 50)) for r in kept), last)
 
 
 def _value_verdicts(exp: Experiment, records: dict) -> list[dict]:
@@ -431,11 +433,11 @@ def _verdicts(exp: Experiment, records: dict, floors: list[dict]) -> list[dict]:
         for claim in exp.claims:
             if not claim.applies_to(task) or (claim.a not in cells and claim.b not in cells):
                 continue
-            a = _side(cells.get(claim.a, []), exp.measure)
+            a = _side(cells.get(claim.a, []), claim.measure)
             if claim.b == 'random_actor' and random is not None:
                 b = Side((floor,), (int(random['episodes']),), ((floor,) * 3,))
             else:
-                b = _side(cells.get(claim.b, []), exp.measure)
+                b = _side(cells.get(claim.b, []), claim.measure)
             result = compare(claim, a, b, floor)
             rows.append({**result, 'task': task,
                          'variant': ','.join(f'{k}={v}' for k, v in variant) or '-',

@@ -32,12 +32,18 @@ Z95 = 1.959963984540054
 
 @dataclasses.dataclass(frozen=True)
 class Claim:
-    """The paper says ``a`` succeeds more than (``greater``) or as often as (``equal``) ``b``."""
+    """
+    The paper says ``a``'s ``measure`` is above (``greater``), below (``less``) or about the
+    same as (``equal``) ``b``'s: success by default; Fig. 8's losses and gradient norms name
+    theirs. A measure other than success has no floor, and no curve known to have levelled
+    off, so its verdict is at most "partial" unless its sides record the last evaluations.
+    """
 
     a: str
     b: str
-    relation: str        # 'greater' | 'equal'
+    relation: str        # 'greater' | 'less' | 'equal'
     text: str = ''
+    measure: str = 'success'
     # The task panels the claim is about; () for every panel that has both sides (the paper's
     # "all but the easiest tasks" is two claims: 'greater' on the others, 'equal' on those).
     tasks: tuple[str, ...] = ()
@@ -46,13 +52,17 @@ class Claim:
         return not self.tasks or task in self.tasks
 
     def __post_init__(self):
-        if self.relation not in ('greater', 'equal'):
-            raise ValueError(f"a claim's relation is 'greater' or 'equal', got {self.relation!r}")
+        if self.relation not in ('greater', 'less', 'equal'):
+            raise ValueError(f"a claim's relation is 'greater', 'less' or 'equal', got "
+                             f'{self.relation!r}')
 
 
 @dataclasses.dataclass(frozen=True)
 class Side:
-    """One algorithm's seeds in a cell: final success rates, episodes each, last evals."""
+    """
+    One algorithm's seeds in a cell: final success rates (or the claim's measure, one value
+    per seed), episodes each, last evals.
+    """
 
     success: tuple[float, ...]
     episodes: tuple[int, ...]
@@ -117,20 +127,24 @@ def compare(claim: Claim, a: Side, b: Side, floor: float) -> dict:
            'seeds_b': len(b.success), 'floor': floor}
     if not a.success or not b.success:
         return {**out, 'verdict': 'not run'}
+    rate = claim.measure == 'success'
     for name, side in (('a', a), ('b', b)):
-        trials = sum(side.episodes)
-        out[f'success_{name}'] = side.successes / trials
-        out[f'wilson_{name}'] = wilson(side.successes, trials)
+        if rate:
+            trials = sum(side.episodes)
+            out[f'success_{name}'] = side.successes / trials
+            out[f'wilson_{name}'] = wilson(side.successes, trials)
         out[f'levelled_{name}'] = side.levelled
     out['difference'] = float(np.mean(a.success) - np.mean(b.success))
     low, high = bootstrap_difference(a.success, b.success)
     out['difference_ci'] = (low, high)
     out['p_permutation'] = permutation_p(a.success, b.success)
-    if out['wilson_a'][0] <= floor and out['wilson_b'][0] <= floor:
+    if rate and out['wilson_a'][0] <= floor and out['wilson_b'][0] <= floor:
         return {**out, 'verdict': 'not shown'}
     levelled = out['levelled_a'] and out['levelled_b']
     if claim.relation == 'greater':
         right, wrong = low > 0, high < 0
+    elif claim.relation == 'less':
+        right, wrong = high < 0, low > 0
     else:
         right, wrong = -EQUALITY_MARGIN < low and high < EQUALITY_MARGIN, low > 0 or high < 0
     if levelled and right:
