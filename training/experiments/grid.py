@@ -198,7 +198,11 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                'Eq. 6-normalised DNCE predictions peak at the true offset (clear diagonal in '
                'the confusion matrix over 1000 states); reliability and ECE are ours',
                _cells([('fetch_reach', ()), ('maze2d_stochastic', ())], ('dnce',), REDUCED),
-               steps=8000, paper_steps=1_000_000, measure='predictions', reduced=True),
+               steps=8000, paper_steps=1_000_000, measure='predictions', reduced=True,
+               value_claims=(ValueClaim('dnce', 'gap5_argmax_is_5', text='Fig. 5: pairs 5 '
+                                        'steps apart peak at exactly 5 steps'),
+                             ValueClaim('dnce', 'gap10_argmax_is_10', text='Fig. 5: pairs 10 '
+                                        'steps apart peak at exactly 10 steps'))),
     Experiment('optimisation', 'Fig. 8',
                'actor and critic losses and gradient norms of CNCE and DNCE stay stable',
                _cells([('fetch_reach', ())], ('cnce', 'dnce'), REDUCED),
