@@ -26,3 +26,20 @@ ax.grid(alpha=0.3)
 ax.legend(fontsize=7)
 fig.tight_layout()
 fig.savefig(HERE / 'fig3_fetch_push_partial.png', dpi=110)
+
+# The verdict rule on what exists: one seed a side, each the 100 held-out episodes of
+# `dnce eval --episodes 100` (DNCE: the shipped fetch_push checkpoint, 3.6e5 env steps; MC
+# regression: its 1.7e5-step checkpoint). No last evaluations are recorded with them, so
+# neither curve counts as levelled off.
+from training.experiments.verdicts import Claim, Side, compare  # noqa: E402
+
+result = compare(Claim('dnce', 'mc_regression', 'greater', 'Fig. 3: DNCE beats MC regression'),
+                 Side((0.68,), (100,)), Side((0.02,), (100,)), floor=0.02)
+with open(HERE / 'verdicts.csv', 'w', newline='') as f:
+    writer = csv.writer(f)
+    writer.writerow(['claim', 'task', 'verdict', 'difference', 'success_a', 'success_b',
+                     'wilson_a', 'wilson_b', 'seeds_a', 'seeds_b', 'levelled'])
+    writer.writerow([result['claim'], 'fetch_push', result['verdict'],
+                     round(result['difference'], 3), result['success_a'], result['success_b'],
+                     [round(x, 3) for x in result['wilson_a']],
+                     [round(x, 3) for x in result['wilson_b']], 1, 1, False])
