@@ -165,16 +165,23 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                       ('mc_regression', 'distance_classifier', 'cnce', 'dnce'), TOY),
                steps=4000, paper_steps=0, measure='prop1',
                claims=(Claim('dnce', 'mc_regression', 'greater', "Prop. 1: DNCE's policy "
-                             "reaches the goal more often than MC regression's"),)),
+                             "reaches the goal more often than MC regression's"),),
+               # The closed form, recorded with every run: its CI is the value itself.
+               value_claims=(ValueClaim('mc_regression', 'regret_a1_exact', 'regret_a1_exact',
+                                        'Prop. 1, exact: the MC choice a1 has positive regret '
+                                        'for p < gamma'),)),
     Experiment('prop2', 'Prop. 2 (Fig. 1b)',
                'toy_chain: MC regression learns d(1,2) = d(2,6) = 1 but d(1,6) = '
                '(2p^2+3(1-p))/(p^2+1-p) > 2: the triangle inequality fails',
                _cells([('toy_chain', (('p', p), ('end_at_goal', True))) for p in P_GRID],
                       ('mc_regression', 'dnce'), TOY),
                steps=2000, paper_steps=0, measure='prop2',
-               value_claims=(ValueClaim('mc_regression', 'triangle_gap', 'triangle_gap_exact',
+               value_claims=(ValueClaim('mc_regression', 'triangle_gap_exact',
+                                        'triangle_gap_exact', 'Prop. 2, exact: the MC distance '
+                                        'violates the triangle inequality'),
+                             ValueClaim('mc_regression', 'triangle_gap', 'triangle_gap_exact',
                                         'Prop. 2: the trained MC distance violates the '
-                                        'triangle inequality'),)),
+                                        'triangle inequality'))),
     Experiment('maze', 'Fig. 10',
                'maze2d_stochastic: DNCE succeeds >= 20 points more often than MC regression',
                _cells([('maze2d_stochastic', ())], ('dnce', 'mc_regression'), REDUCED),
