@@ -292,9 +292,13 @@ def figures_offsets(exp, out, records, root, steps) -> list[str]:
             stats.append(_cell_stats(records[cell], key))
     _bars(axes[0], labels, stats)
     axes[0].set_title('offset ECE of Eq. 6 (95 % CI)')
-    for cell in cells:
+    # The tasks' laws nearly coincide (same episode length, same gamma): open markers of
+    # falling size and their own styles, so no line hides another.
+    for index, cell in enumerate(cells):
         prior = np.array([r['arrays']['replay_prior'] for r in records[cell]]).mean(0)
-        axes[1].plot(np.arange(1, len(prior) + 1), prior, 'o-', label=f'replay law, {cell.task}')
+        axes[1].plot(np.arange(1, len(prior) + 1), prior, LINE_STYLES[index % len(LINE_STYLES)],
+                     marker='os^v'[index % 4], markersize=8 - 3 * (index % 2), fillstyle='none',
+                     label=f'replay law, {cell.task}')
     geometric = records[cells[0]][0]['arrays']['geometric_prior']
     axes[1].plot(np.arange(1, len(geometric) + 1), geometric, 'k--', label='Geom(gamma)')
     axes[1].set_yscale('log')
