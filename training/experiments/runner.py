@@ -373,15 +373,17 @@ def _write_csv(path: Path, columns, rows) -> None:
 
 
 def _floor_rows(exp: Experiment, root: Path, records: dict) -> list[dict]:
-    """Return the random and do-nothing actors of each success task (measured once, kept)."""
-    if exp.measure != 'success':
+    """Return the random and do-nothing actors of each task whose runs measure success."""
+    if not any('success' in r for runs in records.values() for r in runs):
         return []
+    from sim_bridge import tasks
     from training.experiments.measures import floors
     from training.experiments.verdicts import wilson
     cache = paths.experiment_dir(root, exp.name) / 'floors.json'
     known = json.loads(cache.read_text()) if cache.exists() else {}
     rows = []
-    for task in dict.fromkeys(c.task for c in records):
+    # Per task variant: a floor depends on the variant's arguments (toy_trap's p).
+    for task in dict.fromkeys(tasks.variant_name(c.task, c.variant) for c in records):
         if task not in known:
             known[task] = floors(task)
             atomic.write_text(cache, json.dumps(known, indent=1))
@@ -422,12 +424,14 @@ def _value_verdicts(exp: Experiment, records: dict) -> list[dict]:
 
 def _verdicts(exp: Experiment, records: dict, floors: list[dict]) -> list[dict]:
     """Each claim of ``exp`` judged by the verdict rule in every panel that has its sides."""
+    from sim_bridge import tasks
     rows = []
     panels = dict.fromkeys((c.task, c.variant) for c in records)
     for task, variant in panels:
         cells = {c.algo: runs for c, runs in records.items()
                  if (c.task, c.variant) == (task, variant)}
-        random = next((f for f in floors if f['task'] == task and f['actor'] == 'random_actor'),
+        name = tasks.variant_name(task, variant)
+        random = next((f for f in floors if f['task'] == name and f['actor'] == 'random_actor'),
                       None)
         floor = random['success'] if random else 0.0
         for claim in exp.claims:
