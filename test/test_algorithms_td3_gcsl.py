@@ -331,3 +331,37 @@ def test_td3_her_learns_to_reach_and_settle_on_fetch_reach(tmp_path):
     assert summary['final_success'] >= 0.8, summary
     row = list(csv.DictReader(open(tmp_path / 'progress.csv')))[-1]
     assert float(row['eval_final_distance']) < 0.05   # it stays at the goal, not past it
+
+
+def test_mc_regression_norm_puts_one_normaliser_in_front_of_actor_and_critic():
+    agent = Agent(SPEC, small_config('mc_regression_norm', batch_size=32), torch.device('cpu'))
+    replay = slow_walk_replay(episodes=40)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        agent.update(agent.sample_batch(replay, rng))
+    norm, critic = agent.actor.input_norm, agent.critic
+    assert norm.count > 0
+    torch.testing.assert_close(critic.input_norm.mean, norm.mean)
+    torch.testing.assert_close(critic.input_norm.var, norm.var)
+    rows = torch.as_tensor(np.random.default_rng(1).normal(1.0, 0.05, (4, 2 * SPEC.state_dim)),
+                           dtype=torch.float32)
+    state, goal = rows.split(SPEC.state_dim, dim=1)
+    action = torch.zeros(4, SPEC.action_dim)
+    normalised = norm(rows)
+    # The encoders read the normalised halves, each with its own coordinates' statistics.
+    with torch.no_grad():
+        sa = critic.sa_encoder(torch.cat([normalised[:, :SPEC.state_dim], action], -1))
+        g = critic.g_encoder(normalised[:, SPEC.state_dim:])
+        sa_repr, g_repr = critic.encode(state, action, goal)
+    torch.testing.assert_close(sa_repr.reshape(4, -1), sa)
+    torch.testing.assert_close(g_repr.reshape(4, -1), g)
+    # Without it, MC regression reads raw inputs, as Table 1 has it.
+    assert not hasattr(Agent(SPEC, small_config('mc_regression'), torch.device('cpu')).critic,
+                       'input_norm')
+
+
+def test_mc_regression_norm_is_refused_for_image_tasks():
+    with pytest.raises(ValueError, match='normalises state vectors'):
+        Agent(get_spec('fetch_reach_image'),
+              small_config('mc_regression_norm', task='fetch_reach_image'),
+              torch.device('cpu'))

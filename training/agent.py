@@ -94,20 +94,25 @@ class Agent:
         if self.algo.success_reward and self.image_shape is not None:
             raise ValueError(f'algo {self.algo.name!r} needs goal positions for its reward: '
                              f'state tasks only')
+        # HER's normaliser (td3_her, mc_regression_norm): of state vectors only.
+        self.normalizes = self.algo.input_normalizer
+        if self.normalizes and self.image_shape is not None:
+            raise ValueError(f'algo {self.algo.name!r} normalises state vectors; task '
+                             f'{spec.name!r} has images')
         self.actor = TanhGaussianActor(spec.obs_dim, spec.action_dim, config.hidden,
                                        self.image_shape,
-                                       normalize_input=self.algo.input_normalizer).to(device)
+                                       normalize_input=self.normalizes).to(device)
         bins = config.bins if self.algo.distributional else 1
 
         def make_critic():
             return DistributionalCritic(spec.state_dim, spec.action_dim, spec.state_dim, bins,
-                                        config.repr_dim, config.hidden, self.image_shape)
+                                        config.repr_dim, config.hidden, self.image_shape,
+                                        normalize_input=self.normalizes)
 
         self.critic = self.critic_optimizer = None
         if self.algo.critic == 'mlp':
             self.critic = TwinQ(spec.state_dim, spec.action_dim, spec.state_dim,
-                                config.hidden,
-                                normalize_input=self.algo.input_normalizer).to(device)
+                                config.hidden, normalize_input=self.normalizes).to(device)
         elif self.algo.critic:
             self.critic = (TwinCritic(make_critic) if self.algo.temporal_difference
                            else make_critic()).to(device)
@@ -299,7 +304,7 @@ class Agent:
             out = self.engine.update([batch], metrics)
             return None if out is None else out[0]
         b = self.to_tensors(self.relabel(batch))
-        if self.algo.input_normalizer:
+        if self.normalizes:
             self._update_normalizers(b)
         metrics: dict[str, float] = {}
         if self.critic is not None:
@@ -334,7 +339,10 @@ class Agent:
         master = self.actor.input_norm
         master.update(torch.cat([b['state'], b['goal']], dim=-1))
         for module in (self.critic, self.target_critic, self.target_actor):
-            module.input_norm.load_state_dict(master.state_dict())
+            if module is None:   # GCSL has no critic; only TD3 has a target actor
+                continue
+            for part in ((module.q1, module.q2) if isinstance(module, TwinCritic) else (module,)):
+                part.input_norm.load_state_dict(master.state_dict())
 
     def _actor_sac(self, b) -> dict[str, float]:
         cfg = self.config

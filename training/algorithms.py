@@ -91,6 +91,11 @@ ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
     Algorithm('mc_regression', 'Monte Carlo distance regression (Sec. 4): regress the steps to '
               'the relabelled goal, act by minimising it', critic_step='critic_mc_regression',
               actor_score='score_minus_regressed_distance'),
+    Algorithm('mc_regression_norm', "MC regression with HER's running mean/std normaliser of "
+              '[state, goal] in front of actor and critic: the setup under which its distance '
+              'is fit to act on (docs/experiments/mc_regression_probe)', base='mc_regression',
+              input_normalizer=True, critic_step='critic_mc_regression',
+              actor_score='score_minus_regressed_distance'),
     Algorithm('distance_classifier', 'Distance classifier (Sec. 4.3): softmax over the bins, '
               'act by the expected distance', distributional=True,
               critic_step='critic_distance_classifier', actor_score='score_minus_expected_bin'),

@@ -62,24 +62,30 @@ class DistributionalCritic(nn.Module):
 
     def __init__(self, state_dim: int, action_dim: int, goal_dim: int, bins: int,
                  repr_dim: int = 64, hidden: tuple[int, ...] = (256, 256),
-                 image_shape: tuple[int, int, int] | None = None):
+                 image_shape: tuple[int, int, int] | None = None,
+                 normalize_input: bool = False):
         super().__init__()
-        self.bins, self.repr_dim = bins, repr_dim
+        self.bins, self.repr_dim, self.state_dim = bins, repr_dim, state_dim
         if image_shape is not None:
             self.cnn = AtariTorso(image_shape)
             state_dim = goal_dim = self.cnn.out_dim
+        elif normalize_input:   # of [state, goal], as TwinQ's; state vectors only
+            self.input_norm = InputNormalizer(state_dim + goal_dim)
         self.sa_encoder = mlp(state_dim + action_dim, hidden, repr_dim * bins)
         self.g_encoder = mlp(goal_dim, hidden, repr_dim * bins)
 
-    def _features(self, x: torch.Tensor) -> torch.Tensor:
-        return self.cnn(x) if hasattr(self, 'cnn') else x
+    def _features(self, x: torch.Tensor, start: int) -> torch.Tensor:
+        if hasattr(self, 'cnn'):
+            return self.cnn(x)
+        return self.input_norm(x, start) if hasattr(self, 'input_norm') else x
 
     def encode_sa(self, state, action):
-        sa = self.sa_encoder(torch.cat([self._features(state), action], dim=-1))
+        sa = self.sa_encoder(torch.cat([self._features(state, 0), action], dim=-1))
         return sa.view(-1, self.bins, self.repr_dim)
 
     def encode_g(self, goal):
-        return self.g_encoder(self._features(goal)).view(-1, self.bins, self.repr_dim)
+        g = self.g_encoder(self._features(goal, self.state_dim))
+        return g.view(-1, self.bins, self.repr_dim)
 
     def encode(self, state, action, goal):
         """Representations (batch, h, repr_dim) of state-action pairs and of goals."""
@@ -190,9 +196,11 @@ class InputNormalizer(nn.Module):
         self.var.copy_(m2 / total)
         self.count.copy_(total)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        std = self.var.sqrt().clamp(min=self.EPS).to(x.dtype)
-        return ((x - self.mean.to(x.dtype)) / std).clamp(-self.CLIP, self.CLIP)
+    def forward(self, x: torch.Tensor, start: int = 0) -> torch.Tensor:
+        """Normalise ``x``, the coordinates ``start:start + x.shape[-1]`` of a row."""
+        end = start + x.shape[-1]
+        std = self.var[start:end].sqrt().clamp(min=self.EPS).to(x.dtype)
+        return ((x - self.mean[start:end].to(x.dtype)) / std).clamp(-self.CLIP, self.CLIP)
 
 
 class TwinQ(nn.Module):

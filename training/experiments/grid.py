@@ -156,6 +156,10 @@ def _cells(tasks_variants, algos, overrides) -> tuple[Cell, ...]:
                  for task, variant in tasks_variants for algo in algos)
 
 
+# MC regression as it learns here (docs/experiments/mc_regression_probe): HER's input
+# normaliser, and an entropy bonus that keeps its actor from following the behaviour's drift.
+MC_REGRESSION_NORM = Cell('fetch_reach', 'mc_regression_norm', (),
+                          tuple(sorted({**CONVERGED, 'alpha': 0.5}.items())))
 P_GRID = (0.1, 0.5, 0.9)
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment('prop1', 'Fig. 2 (Prop. 1)',
@@ -197,10 +201,14 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment('fetch_reach_converged', 'Figs. 3, 4, 6, 7, 11 (fetch_reach panels)',
                'fetch_reach_all at 3e4 env steps with one update per step (Table 1), plus '
                'TD3+HER and GCSL: the budget at which the baselines can be judged',
-               _cells([('fetch_reach', ())], ALL_ALGOS + ('td3_her', 'gcsl'), CONVERGED),
+               _cells([('fetch_reach', ())], ALL_ALGOS + ('td3_her', 'gcsl'), CONVERGED)
+               + (MC_REGRESSION_NORM,),
                steps=30_000, paper_steps=1_000_000, measure='success',
                claims=FETCH_REACH_CLAIMS + FIG6_CLAIMS[1:]
-               + (Claim('dnce', 'gcsl', 'greater', 'Fig. 7: DNCE beats GCSL'),)),
+               + (Claim('dnce', 'gcsl', 'greater', 'Fig. 7: DNCE beats GCSL'),
+                  Claim('mc_regression_norm', 'random_actor', 'greater',
+                        "Fig. 3: MC regression succeeds at fetch_reach (ours: with HER's "
+                        'normaliser and alpha = 0.5)'))),
     Experiment('predictions', 'Figs. 5, 13',
                'Eq. 6-normalised DNCE predictions peak at the true offset (clear diagonal in '
                'the confusion matrix over 1000 states); reliability and ECE are ours',

@@ -20,6 +20,8 @@ VARIANT is a '+'-joined subset of:
   uniform  every collected action uniform in the action box (no drift of an initial policy:
            the data of a pure random walk, whose Bayes-optimal E[H | s, a, g] prefers the
            step toward g);
+  explore  HER's random_eps: a collected action is uniform in the box with probability 0.3,
+           else the policy's sample (data the actor cannot narrow to its drift);
   table1   nothing changed (Table 1 as `dnce train` runs it).
 Each variant changes training/steps.py's MC regression functions in this process only;
 `dnce train` is untouched. Prints the training-time evaluations (progress.csv in OUT_DIR).
@@ -41,7 +43,7 @@ from training.networks import InputNormalizer
 from training.experiments.measures import load_agent
 from training.trainer import train
 
-VARIANTS = ('table1', 'norm', 'log', 'penalty', 'twin', 'frozen', 'uniform')
+VARIANTS = ('table1', 'norm', 'log', 'penalty', 'twin', 'frozen', 'uniform', 'explore')
 
 
 def install(parts: set[str]) -> None:
@@ -112,14 +114,17 @@ def install(parts: set[str]) -> None:
     steps.ACTOR_SCORES['score_minus_regressed_distance'] = score
     if 'frozen' in parts:
         agent_module.Agent._actor_sac = lambda self, b: {}
-    if 'uniform' in parts:
+    if parts & {'uniform', 'explore'}:
         policy_act = agent_module.Agent.act
+        share = 1.0 if 'uniform' in parts else 0.3
 
         def act(self, obs, deterministic, actor=None, generator=None):
+            action = policy_act(self, obs, deterministic, actor, generator)
             if deterministic:
-                return policy_act(self, obs, deterministic, actor, generator)
-            shape = (np.asarray(obs).shape[0], self.spec.action_dim)
-            return (torch.rand(shape, generator=self.generator) * 2 - 1).numpy()
+                return action
+            uniform = torch.rand(action.shape, generator=self.generator).numpy() * 2 - 1
+            rows = torch.rand(action.shape[0], generator=self.generator).numpy() < share
+            return np.where(rows[:, None], uniform, action).astype(action.dtype)
 
         agent_module.Agent.act = act
     return score
