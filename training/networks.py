@@ -75,6 +75,8 @@ class DistributionalCritic(nn.Module):
         self.g_encoder = mlp(goal_dim, hidden, repr_dim * bins)
 
     def _features(self, x: torch.Tensor, start: int) -> torch.Tensor:
+        """The encoders' input: CNN features of images, or [state, goal] coordinates from
+        ``start`` (0 for states, state_dim for goals) normalised when there is a normaliser."""
         if hasattr(self, 'cnn'):
             return self.cnn(x)
         return self.input_norm(x, start) if hasattr(self, 'input_norm') else x
@@ -126,13 +128,14 @@ class DistributionalCritic(nn.Module):
         ``grouped=None`` groups on the CPU only. Returns ``(own_bin (B, B), g_repr (B, h, d))``,
         equal to ``own_bin_logits`` of ``encode`` up to float rounding either way.
         """
-        features = self.sa_encoder[:-1](torch.cat([self._features(state), action], dim=-1))
+        features = self.sa_encoder[:-1](torch.cat([self._features(state, 0), action], dim=-1))
         head = self.sa_encoder[-1]
         if not (features.device.type == 'cpu' if grouped is None else grouped):
             g_repr = self.encode_g(goal)
             sa_repr = head(features).view(-1, self.bins, self.repr_dim)
             return self.own_bin_logits(sa_repr, g_repr, bins), g_repr
-        g_features, g_head = self.g_encoder[:-1](self._features(goal)), self.g_encoder[-1]
+        g_features = self.g_encoder[:-1](self._features(goal, self.state_dim))
+        g_head = self.g_encoder[-1]
         # One stack of both heads (zero-padded to one width, as the engine stacks them).
         width = max(features.shape[-1], g_features.shape[-1])
         hidden = [F.pad(x, (0, width - x.shape[-1])) for x in (features, g_features)]
