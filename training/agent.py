@@ -339,10 +339,8 @@ class Agent:
         master = self.actor.input_norm
         master.update(torch.cat([b['state'], b['goal']], dim=-1))
         for module in (self.critic, self.target_critic, self.target_actor):
-            if module is None:   # GCSL has no critic; only TD3 has a target actor
-                continue
-            for part in ((module.q1, module.q2) if isinstance(module, TwinCritic) else (module,)):
-                part.input_norm.load_state_dict(master.state_dict())
+            if module is not None:   # mc_regression_norm has no target networks
+                module.input_norm.load_state_dict(master.state_dict())
 
     def _actor_sac(self, b) -> dict[str, float]:
         cfg = self.config

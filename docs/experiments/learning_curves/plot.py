@@ -24,7 +24,9 @@ PANELS = [
         ('--profile wallclock (1 per 4 env steps), seed 0',
          ['campaign_fetch_push_utd025/progress.csv'], 'C0-')]),
     ('sawyer_push', 0.5, [
-        ('Table 1, seed 0', ['fetch_push_relabel/sawyer_push_full_seed0.csv'], 'C3-')]),
+        ('Table 1 to 1.2e5, then the campaign (1 per 4 env steps, 1 per step from 3.3e5), '
+         'seed 0', ['fetch_push_relabel/sawyer_push_full_seed0.csv',
+                    'campaign_sawyer_push/progress.csv'], 'C3-')]),
     ('sawyer_bin', 0.4, [
         ('Table 1, seed 0', ['fetch_push_relabel/sawyer_bin_full_seed0.csv'], 'C3-')]),
 ]
