@@ -163,7 +163,10 @@ def test_realtime_namespaced_sim_time_reaches_and_stops_on_a_dead_policy(tmp_pat
         policy = group.start('policy_node', params, namespace=ns, env=env, log_dir=tmp_path)
         op = Operator(ns)
         root = Operator()  # the absolute /clock must stay silent: each robot has its own
-        op.publish_goal(README_GOAL, qos(True, False), group=group)
+        # Latched: under a loaded CPU a node can match the publisher after the goal was sent
+        # (seen in CI: neither node logged the goal), and a volatile goal is then lost; the
+        # QoS variants themselves are the subject of the test above.
+        op.publish_goal(README_GOAL, qos(True, True), group=group)
         # Realtime: the sim steps on the wall clock whether or not an answer came in time, so
         # under a loaded CPU the reach takes longer than in lockstep.
         end = op.wait_end(0, group, timeout=180.0)

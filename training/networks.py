@@ -75,8 +75,12 @@ class DistributionalCritic(nn.Module):
         self.g_encoder = mlp(goal_dim, hidden, repr_dim * bins)
 
     def _features(self, x: torch.Tensor, start: int) -> torch.Tensor:
-        """The encoders' input: CNN features of images, or [state, goal] coordinates from
-        ``start`` (0 for states, state_dim for goals) normalised when there is a normaliser."""
+        """
+        Return the encoders' input: CNN features of images, or the coordinates.
+
+        Coordinates from ``start`` of [state, goal] (0 for states, state_dim for goals),
+        normalised when the critic has a normaliser.
+        """
         if hasattr(self, 'cnn'):
             return self.cnn(x)
         return self.input_norm(x, start) if hasattr(self, 'input_norm') else x

@@ -397,7 +397,7 @@ def _floor_rows(exp: Experiment, root: Path, records: dict) -> list[dict]:
 
 
 def _side(runs, key: str = 'success') -> Side:
-    """The seeds' values of ``key`` (success, or a Fig. 8 measure); last evals for success."""
+    """Return the seeds' values of ``key`` (success, or a Fig. 8 measure) as a Side."""
     kept = [r for r in runs if r.get(key) is not None]
     last = (tuple(tuple(r.get('arrays', {}).get('last_evals', ())) for r in kept)
             if key == 'success' and all('last_evals' in r.get('arrays', {}) for r in kept)

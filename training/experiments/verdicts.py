@@ -33,6 +33,8 @@ Z95 = 1.959963984540054
 @dataclasses.dataclass(frozen=True)
 class Claim:
     """
+    A claim of the paper comparing two algorithms on one measure.
+
     The paper says ``a``'s ``measure`` is above (``greater``), below (``less``) or about the
     same as (``equal``) ``b``'s: success by default; Fig. 8's losses and gradient norms name
     theirs. A measure other than success has no floor, and no curve known to have levelled
@@ -60,8 +62,10 @@ class Claim:
 @dataclasses.dataclass(frozen=True)
 class Side:
     """
-    One algorithm's seeds in a cell: final success rates (or the claim's measure, one value
-    per seed), episodes each, last evals.
+    One algorithm's seeds in a cell.
+
+    Final success rates (or the claim's measure, one value per seed), episodes each, and the
+    last evaluations.
     """
 
     success: tuple[float, ...]
