@@ -149,6 +149,7 @@ def _curves(runs, key='eval_success', trials_per_seed: int = 0):
 
 
 LINE_STYLES = ('-', '--', '-.', ':')
+_UNSET = object()
 
 
 def figures_success(exp, out, records, root, steps) -> list[str]:
@@ -173,8 +174,10 @@ def figures_success(exp, out, records, root, steps) -> list[str]:
         wall = np.array(_curves(runs, 'wall_s')[1]) / 60.0
         column = panels.index((cell.task, cell.variant))
         seeds_in_panel.setdefault(column, set()).add(len(runs))
+        # What sets the cell apart: not its grid's budget or evaluation settings.
         changed = ','.join(f'{k}={v}' for k, v in cell.overrides
-                           if k not in REDUCED and k not in TOY)
+                           if k not in ('eval_every', 'eval_episodes')
+                           and v not in (REDUCED.get(k, _UNSET), TOY.get(k, _UNSET)))
         label = f'{cell.algo}{" " + changed if changed else ""} (n={len(runs)} seeds)'
         style = LINE_STYLES[index % len(LINE_STYLES)]
         for ax, along in zip(axes[:, column], (np.array(x), wall)):
