@@ -152,6 +152,16 @@ LINE_STYLES = ('-', '--', '-.', ':')
 _UNSET = object()
 
 
+def _has_curves(records) -> bool:
+    return any(Path(r['run'], 'progress.csv').exists() for runs in records.values() for r in runs)
+
+
+def _kept(path: Path, root) -> str:
+    # Aggregating committed measures without their runs (their progress.csv): an empty plot
+    # would replace the curves drawn when the runs were there.
+    return f'{path} kept: no run under {Path(root) / "runs"} has a progress.csv'
+
+
 def figures_success(exp, out, records, root, steps) -> list[str]:
     """
     Plot learning curves (Figs. 3, 4, 10 form): success vs env steps, mean and 95 % interval.
@@ -161,6 +171,8 @@ def figures_success(exp, out, records, root, steps) -> list[str]:
     band is Wilson's over every evaluation episode of the cell; styles differ per line so
     that none hides another; a budget below the paper's says "partial" in the title.
     """
+    if not _has_curves(records):
+        return [_kept(out / f'{exp.name}.png', root)]
     plt = _pyplot()
     panels = list(dict.fromkeys((c.task, c.variant) for c in records))
     columns = max(len(panels), 1)
@@ -183,9 +195,6 @@ def figures_success(exp, out, records, root, steps) -> list[str]:
         for ax, along in zip(axes[:, column], (np.array(x), wall)):
             line, = ax.plot(along, mean, style, label=label, marker='o', markersize=2)
             ax.fill_between(along, low, high, alpha=0.15, color=line.get_color())
-    if not seeds_in_panel:
-        plt.close(fig)
-        return [_kept(out / f'{exp.name}.png', root)]
     partial = steps < exp.paper_steps
     for column, (task, variant) in enumerate(panels):
         label = ','.join(f'{k}={v}' for k, v in variant)
@@ -250,16 +259,6 @@ def figures_predictions(exp, out, records, root, steps) -> list[str]:
                 f'{len(runs)} seeds')
             written.append(str(path))
     return written
-
-
-def _has_curves(records) -> bool:
-    return any(Path(r['run'], 'progress.csv').exists() for runs in records.values() for r in runs)
-
-
-def _kept(path: Path, root) -> str:
-    # Aggregating committed measures without their runs (their progress.csv): an empty plot
-    # would replace the curves drawn when the runs were there.
-    return f'{path} kept: no run under {Path(root) / "runs"} has a progress.csv'
 
 
 def figures_optimisation(exp, out, records, root, steps) -> list[str]:

@@ -14,6 +14,7 @@ import numpy as np
 from training import calibration
 from training.experiments import paths
 from training.experiments.grid import Cell
+from training.experiments.stats import EPISODES_OF_MEASURE
 
 
 # -- loading a trained run -------------------------------------------------------------------
@@ -52,7 +53,7 @@ def evaluate(agent, task: str, episodes: int, seed: int = 77_000) -> dict:
 
 
 # -- measures --------------------------------------------------------------------------------
-PROP1_EPISODES = 100
+PROP1_EPISODES = EPISODES_OF_MEASURE['prop1']
 
 
 def measure_prop1(directory: Path, cell: Cell, config, out: Path) -> dict:
@@ -103,7 +104,7 @@ def measure_prop2(directory: Path, cell: Cell, config, out: Path) -> dict:
     return values
 
 
-SUCCESS_EPISODES = 50
+SUCCESS_EPISODES = EPISODES_OF_MEASURE['success']
 
 
 def measure_success(directory: Path, cell: Cell, config, out: Path) -> dict:

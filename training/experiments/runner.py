@@ -22,7 +22,7 @@ from training.experiments import paths
 from training.experiments.grid import Cell, Experiment, run_config
 from training.experiments.measures import MEASURES
 from training.experiments.figures import FIGURES
-from training.experiments.stats import cell_stats
+from training.experiments.stats import EPISODES_OF_MEASURE, cell_stats
 from training.experiments.verdicts import Side, compare, compare_value
 
 CSV_COLUMNS = ('experiment', 'task', 'variant', 'algo', 'metric', 'mean', 'ci95_low',
@@ -388,7 +388,7 @@ def _floor_rows(exp: Experiment, root: Path, records: dict) -> list[dict]:
             known[task] = floors(task)
             atomic.write_text(cache, json.dumps(known, indent=1))
         for actor, result in known[task].items():
-            episodes = int(result.get('episodes', 50))
+            episodes = int(result.get('episodes', EPISODES_OF_MEASURE['success']))
             low, high = wilson(int(round(result['success'] * episodes)), episodes)
             rows.append({'task': task, 'actor': actor, 'success': result['success'],
                          'wilson_low': low, 'wilson_high': high, 'episodes': episodes,
@@ -403,7 +403,7 @@ def _side(runs, key: str = 'success') -> Side:
             if key == 'success' and all('last_evals' in r.get('arrays', {}) for r in kept)
             else ())
     return Side(tuple(float(r[key]) for r in kept),
-                tuple(int(r.get('episodes', 50)) for r in kept), last)
+                tuple(int(r.get('episodes', EPISODES_OF_MEASURE['success'])) for r in kept), last)
 
 
 def _value_verdicts(exp: Experiment, records: dict) -> list[dict]:

@@ -7,104 +7,66 @@ VARIANT is a '+'-joined subset of:
            (networks.InputNormalizer, as td3_her has): the gripper moves centimetres in
            coordinates of size ~1, which the regressor must resolve against targets whose
            noise is ~14 steps;
-  log      regress log(steps) instead of steps (the actor still minimises it: the same order);
   penalty  HER's action penalty, 1.0 * mean(a^2) added to the actor loss (what took td3_her
            out of the corner of the action box);
-  twin     a second, independently initialised regressor trained on the same batches, and
-           the actor minimises the larger of the two (TD3's pessimism against the actor
-           seeking where one regressor extrapolates low);
   frozen   the actor never learns (it stays the initial, near-random policy that also
            collects), so the regressor is fitted on undirected data alone; at the end the
            regressor acts greedily: at each step the action of least regressed distance
            among 512 uniform ones (Shah et al. 2021's use of a distance), 50 episodes;
-  uniform  every collected action uniform in the action box (no drift of an initial policy:
-           the data of a pure random walk, whose Bayes-optimal E[H | s, a, g] prefers the
-           step toward g);
   explore  HER's random_eps: a collected action is uniform in the box with probability 0.3,
            else the policy's sample (data the actor cannot narrow to its drift);
   table1   nothing changed (Table 1 as `dnce train` runs it).
 Each variant changes training/steps.py's MC regression functions in this process only;
-`dnce train` is untouched. Prints the training-time evaluations (progress.csv in OUT_DIR).
+`dnce train` is untouched (`--algo mc_regression_norm` is the normaliser of actor and critic
+as an algorithm of the registry). Prints the training-time evaluations (progress.csv in
+OUT_DIR).
 """
-import copy
 import json
 import sys
 import time
 from pathlib import Path
 
-import torch
-
 import numpy as np
+import torch
 
 from sim_bridge import tasks
 from training import agent as agent_module, evaluation, losses, steps
 from training.config import TrainConfig
-from training.networks import InputNormalizer
 from training.experiments.measures import load_agent
+from training.networks import InputNormalizer
 from training.trainer import train
 
-VARIANTS = ('table1', 'norm', 'log', 'penalty', 'twin', 'frozen', 'uniform', 'explore')
+VARIANTS = ('table1', 'norm', 'penalty', 'frozen', 'explore')
+RANDOM_ACTION_SHARE = 0.3   # HER's random_eps
 
 
-def install(parts: set[str]) -> None:
+def install(parts: set[str]):
+    """Replace the MC regression critic step and actor score; return the score."""
     normalizer = InputNormalizer(0)
     raw_diagonal = steps._diagonal
 
+    def normalized(state, goal):
+        n = state.shape[-1]
+        if normalizer.mean.shape[0] != 2 * n:
+            normalizer.__init__(2 * n)
+        x = normalizer(torch.cat([state, goal], -1))
+        return x[..., :n], x[..., n:]
+
     def diagonal(agent, state, action, goal):
         if 'norm' in parts:
-            n = state.shape[-1]
-            if normalizer.mean.shape[0] != 2 * n:
-                normalizer.__init__(2 * n)
-            x = normalizer(torch.cat([state, goal], -1))
-            state, goal = x[..., :n], x[..., n:]
+            state, goal = normalized(state, goal)
         return raw_diagonal(agent, state, action, goal)
-
-    def twin_of(agent):
-        if not hasattr(agent, 'mc_twin'):
-            twin = copy.deepcopy(agent.critic)
-            for module in twin.modules():
-                if hasattr(module, 'reset_parameters'):
-                    module.reset_parameters()
-            agent.mc_twin = twin
-            agent.mc_twin_optimizer = torch.optim.Adam(twin.parameters(),
-                                                       lr=agent.config.learning_rate)
-        return agent.mc_twin
-
-    def twin_diagonal(agent, state, action, goal):
-        twin = twin_of(agent)
-        if 'norm' in parts:
-            n = state.shape[-1]
-            x = normalizer(torch.cat([state, goal], -1))
-            state, goal = x[..., :n], x[..., n:]
-        return twin.diagonal_logits(*twin.encode(state, action, goal))[..., 0]
-
-    def target_of(b):
-        target = b['offset'].to(torch.float32)
-        return target.log() if 'log' in parts else target
 
     def critic_step(agent, b):
         if 'norm' in parts:
-            n = b['state'].shape[-1]
-            if normalizer.mean.shape[0] != 2 * n:
-                normalizer.__init__(2 * n)
+            normalized(b['state'], b['goal'])   # sized before its first update
             normalizer.update(torch.cat([b['state'], b['goal']], -1))
         predicted = diagonal(agent, b['state'], b['action'], b['goal'])[..., 0]
-        target = target_of(b).to(predicted.dtype)
-        steps_hit = (predicted.detach().exp() if 'log' in parts else predicted.detach()).round()
-        hit = (steps_hit == b['offset']).float().mean().item()
-        if 'twin' in parts:
-            twin_of(agent)   # created before its optimiser is read
-            optimizer = agent.mc_twin_optimizer
-            optimizer.zero_grad(set_to_none=True)
-            losses.F.mse_loss(twin_diagonal(agent, b['state'], b['action'], b['goal']),
-                              target_of(b)).backward()
-            optimizer.step()
-        return losses.F.mse_loss(predicted, target), {'critic_accuracy': hit}
+        hit = (predicted.detach().round() == b['offset']).float().mean().item()
+        return losses.mc_regression_loss(predicted, b['offset']), {'critic_accuracy': hit}
 
     def score(agent, state, action, goal):
         value = -diagonal(agent, state, action, goal)[..., 0]
-        if 'twin' in parts:
-            value = torch.minimum(value, -twin_diagonal(agent, state, action, goal))
         if 'penalty' in parts:
             # The actor loss is mean(alpha log pi - score): this adds 1.0 * mean(a^2).
             value = value - action.pow(2).mean(-1)
@@ -114,17 +76,17 @@ def install(parts: set[str]) -> None:
     steps.ACTOR_SCORES['score_minus_regressed_distance'] = score
     if 'frozen' in parts:
         agent_module.Agent._actor_sac = lambda self, b: {}
-    if parts & {'uniform', 'explore'}:
+    if 'explore' in parts:
         policy_act = agent_module.Agent.act
-        share = 1.0 if 'uniform' in parts else 0.3
 
         def act(self, obs, deterministic, actor=None, generator=None):
             action = policy_act(self, obs, deterministic, actor, generator)
             if deterministic:
                 return action
             uniform = torch.rand(action.shape, generator=self.generator).numpy() * 2 - 1
-            rows = torch.rand(action.shape[0], generator=self.generator).numpy() < share
-            return np.where(rows[:, None], uniform, action).astype(action.dtype)
+            rows = torch.rand(action.shape[0], generator=self.generator).numpy()
+            return np.where((rows < RANDOM_ACTION_SHARE)[:, None], uniform,
+                            action).astype(action.dtype)
 
         agent_module.Agent.act = act
     return score
@@ -167,7 +129,6 @@ def main():
         f = line.split(',')
         print('env', f[0], 'success', f[3], 'final distance', f[5], 'critic loss', f[6])
     if 'frozen' in parts:
-        # The loaded agent has no twin: combine frozen with norm, log only.
         print('greedy', greedy_success(load_agent(out, config), score))
 
 
