@@ -5,8 +5,8 @@
 
 # Algorithm: dnce | dnce_tc (multi-step consistency, Eq. 18) | dnce_tc1 (1-step, Eq. 14) |
 # cnce | c_learning | mc_regression | mc_regression_norm (with HER's input normaliser) |
-# distance_classifier | ensemble | td3_her | gcsl (App. D.1 baselines)
-# (training/algorithms.py, which validates the name).
+# distance_classifier | distance_classifier_norm | ensemble | td3_her | gcsl (App. D.1
+# baselines) (training/algorithms.py, which validates the name).
 algo: dnce
 
 # Seed of networks, replay sampling and envs.

@@ -333,8 +333,13 @@ def test_td3_her_learns_to_reach_and_settle_on_fetch_reach(tmp_path):
     assert float(row['eval_final_distance']) < 0.05   # it stays at the goal, not past it
 
 
-def test_mc_regression_norm_puts_one_normaliser_in_front_of_actor_and_critic():
-    agent = Agent(SPEC, small_config('mc_regression_norm', batch_size=32), torch.device('cpu'))
+NORMALISED = {'mc_regression_norm': 'mc_regression',
+              'distance_classifier_norm': 'distance_classifier'}
+
+
+@pytest.mark.parametrize('algo', NORMALISED)
+def test_a_norm_algo_puts_one_normaliser_in_front_of_actor_and_critic(algo):
+    agent = Agent(SPEC, small_config(algo, batch_size=32), torch.device('cpu'))
     replay = slow_walk_replay(episodes=40)
     rng = np.random.default_rng(5)
     for _ in range(3):
@@ -355,13 +360,13 @@ def test_mc_regression_norm_puts_one_normaliser_in_front_of_actor_and_critic():
         sa_repr, g_repr = critic.encode(state, action, goal)
     torch.testing.assert_close(sa_repr.reshape(4, -1), sa)
     torch.testing.assert_close(g_repr.reshape(4, -1), g)
-    # Without it, MC regression reads raw inputs, as Table 1 has it.
-    assert not hasattr(Agent(SPEC, small_config('mc_regression'), torch.device('cpu')).critic,
-                       'input_norm')
+    # Without it, the same algorithm reads raw inputs, as Table 1 has it.
+    assert not hasattr(Agent(SPEC, small_config(NORMALISED[algo]),
+                             torch.device('cpu')).critic, 'input_norm')
 
 
-def test_mc_regression_norm_is_refused_for_image_tasks():
+@pytest.mark.parametrize('algo', NORMALISED)
+def test_a_norm_algo_is_refused_for_image_tasks(algo):
     with pytest.raises(ValueError, match='normalises state vectors'):
-        Agent(get_spec('fetch_reach_image'),
-              small_config('mc_regression_norm', task='fetch_reach_image'),
+        Agent(get_spec('fetch_reach_image'), small_config(algo, task='fetch_reach_image'),
               torch.device('cpu'))

@@ -99,6 +99,10 @@ ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
     Algorithm('distance_classifier', 'Distance classifier (Sec. 4.3): softmax over the bins, '
               'act by the expected distance', distributional=True,
               critic_step='critic_distance_classifier', actor_score='score_minus_expected_bin'),
+    Algorithm('distance_classifier_norm', "The distance classifier with HER's normaliser of "
+              '[state, goal] in front of actor and critic, as mc_regression_norm',
+              base='distance_classifier', distributional=True, input_normalizer=True,
+              critic_step='critic_distance_classifier', actor_score='score_minus_expected_bin'),
     Algorithm('ensemble', 'Last-layer ensemble (App. D.3): the distributional critic trained '
               'with the contrastive NCE loss in every bin', distributional=True,
               critic_step='critic_ensemble', actor_score='score_mean_of_heads'),

@@ -89,7 +89,7 @@ class TrainConfig:
     algo: str = setting(
         'dnce', 'Algorithm: dnce | dnce_tc (multi-step consistency, Eq. 18) | dnce_tc1 '
         '(1-step, Eq. 14) | cnce | c_learning | mc_regression | mc_regression_norm (with '
-        "HER's input normaliser) | distance_classifier | "
+        "HER's input normaliser) | distance_classifier | distance_classifier_norm | "
         'ensemble | td3_her | gcsl (App. D.1 baselines) (training/algorithms.py, which '
         'validates the name).')
     seed: int = setting(0, 'Seed of networks, replay sampling and envs.', low=0)

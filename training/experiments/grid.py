@@ -160,6 +160,10 @@ def _cells(tasks_variants, algos, overrides) -> tuple[Cell, ...]:
 # normaliser, and an entropy bonus that keeps its actor from following the behaviour's drift.
 MC_REGRESSION_NORM = Cell('fetch_reach', 'mc_regression_norm', (),
                           tuple(sorted({**CONVERGED, 'alpha': 0.5}.items())))
+# The distance classifier, Sec. 4.3's other MC distance, under the same two details: whether
+# its failure is the method's (the paper's claim) or the raw inputs' and narrowed actor's.
+DISTANCE_CLASSIFIER_NORM = dataclasses.replace(MC_REGRESSION_NORM,
+                                               algo='distance_classifier_norm')
 P_GRID = (0.1, 0.5, 0.9)
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment('prop1', 'Fig. 2 (Prop. 1)',
@@ -202,13 +206,16 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                'fetch_reach_all at 3e4 env steps with one update per step (Table 1), plus '
                'TD3+HER and GCSL: the budget at which the baselines can be judged',
                _cells([('fetch_reach', ())], ALL_ALGOS + ('td3_her', 'gcsl'), CONVERGED)
-               + (MC_REGRESSION_NORM,),
+               + (MC_REGRESSION_NORM, DISTANCE_CLASSIFIER_NORM),
                steps=30_000, paper_steps=1_000_000, measure='success',
                claims=FETCH_REACH_CLAIMS + FIG6_CLAIMS[1:]
                + (Claim('dnce', 'gcsl', 'greater', 'Fig. 7: DNCE beats GCSL'),
                   Claim('mc_regression_norm', 'random_actor', 'greater',
                         "Fig. 3: MC regression succeeds at fetch_reach (ours: with HER's "
-                        'normaliser and alpha = 0.5)'))),
+                        'normaliser and alpha = 0.5)'),
+                  Claim('distance_classifier_norm', 'random_actor', 'equal',
+                        "Fig. 3: the distance classifier fails (ours: with HER's normaliser "
+                        'and alpha = 0.5)'))),
     Experiment('predictions', 'Figs. 5, 13',
                'Eq. 6-normalised DNCE predictions peak at the true offset (clear diagonal in '
                'the confusion matrix over 1000 states); reliability and ECE are ours',
